@@ -228,21 +228,37 @@ class Plant:
         self.emax = np.array([p.emax for p in self.patients])
         self.u_max = np.array([p.u_max for p in self.patients])
         self._unit_pd = bool(np.all(self.e0 == 0.0) and np.all(self.emax == 1.0))
-        self.x = np.zeros((len(self.patients), 4))
+        self._xt = np.zeros((4, len(self.patients)))  # lanes last: each compartment is a contiguous row
         self._disc: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def n(self) -> int:
         return len(self.patients)
 
+    @property
+    def x(self) -> np.ndarray:
+        """State (n, 4) in mg (a view: writing to it changes the plant)."""
+        return self._xt.T
+
+    @x.setter
+    def x(self, value) -> None:
+        v = np.asarray(value, dtype=float)
+        if v.shape != (self.n, 4):
+            raise ValueError(f"plant state must have shape {(self.n, 4)}, got {v.shape}")
+        self._xt = np.ascontiguousarray(v.T)
+
     def discretised(self, dt: float):
         """(Ad, Bd) for step dt (min), cached per dt; Ad is (n, 4, 4), Bd (n, 4)."""
+        return self._discretised_t(dt)[2:]
+
+    def _discretised_t(self, dt: float):
+        """(Ad as (4, 4, n), Bd as (4, n), Ad, Bd): lanes-last copies for advance()."""
         d = self._disc.get(dt)
         if d is None:
             if len(self._disc) > 64:
                 self._disc.clear()
-            d = zoh(self.A, self.B, dt)
-            d = (np.ascontiguousarray(d[0]), np.ascontiguousarray(d[1]))
+            ad, bd = zoh(self.A, self.B, dt)
+            d = (np.ascontiguousarray(ad.transpose(1, 2, 0)), np.ascontiguousarray(bd.T), ad, bd)
             self._disc[dt] = d
         return d
 
@@ -250,16 +266,17 @@ class Plant:
         """Integrate over dt (min) with rate u (mg/min, shape (n,)) held constant."""
         if dt <= 0.0:
             return
-        ad, bd = self.discretised(dt)
-        self.x = np.einsum("nij,nj->ni", ad, self.x) + bd * np.asarray(u, dtype=float)[:, None]
+        d = self._disc.get(dt) or self._discretised_t(dt)
+        self._xt = np.einsum("ijn,jn->in", d[0], self._xt) + d[1] * np.asarray(u, dtype=float)
 
     def output(self, d=1.0):
         """True marker y (n,) with effect-site output disturbance factor d."""
+        x4 = self._xt[3] if (isinstance(d, float) and d == 1.0) else d * self._xt[3]
         if self._unit_pd:  # E0 = 0, Emax = 1 (the paper): the same formula with fewer operations
-            r = np.power(np.maximum(d * self.x[:, 3], 0.0) / self.x50, self.gamma)
+            r = np.power(np.maximum(x4, 0.0) / self.x50, self.gamma)
             return r / (1.0 + r)
-        return hill(d * self.x[:, 3], self.x50, self.gamma, self.e0, self.emax)
+        return hill(x4, self.x50, self.gamma, self.e0, self.emax)
 
     def scale_x4(self, factor) -> None:
         """Multiply the effect-site amount (state-jump reading of the disturbance)."""
-        self.x[:, 3] *= factor
+        self._xt[3] *= factor

@@ -84,7 +84,7 @@ class Controller(abc.ABC):
         self.windup = (u_c <= 0.0) | (u_c >= self.u_max)
 
     def _integrate(self, dt: float, integrate) -> None:
-        on = self.engaged & ~self.windup
+        on = self.engaged > self.windup  # engaged and not wound up (bools)
         if integrate is not True:
             on &= np.asarray(integrate, dtype=bool)
         self.z += self.e * (dt * on)

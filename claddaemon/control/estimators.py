@@ -32,22 +32,33 @@ class SteadyStateKF:
         self.model = model
         self.L = np.atleast_2d(np.asarray(L, dtype=float))
         self.n = self.L.shape[0]
-        self.x = np.zeros((self.n, 4))
+        self._LT = np.ascontiguousarray(self.L.T)
+        self.xt = np.zeros((4, self.n))  # lanes last (4, n): the layout the arithmetic uses
         self.c4 = float(model.C[3])
         self._disc: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
+    @property
+    def x(self) -> np.ndarray:
+        """Estimates (n, 4) in mg (a view of xt)."""
+        return self.xt.T
+
+    @x.setter
+    def x(self, value) -> None:
+        v = np.broadcast_to(np.asarray(value, dtype=float), (self.n, 4))
+        self.xt = np.ascontiguousarray(v.T)
+
     def update(self, z: np.ndarray) -> None:
         """Measurement update with z = y - y_sp + C x_sp (n,)."""
-        innov = z - self.c4 * self.x[:, 3]
-        self.x += self.L * innov[:, None]
+        innov = z - self.c4 * self.xt[3]
+        self.xt += self._LT * innov
 
     def predict(self, u: np.ndarray, dt: float) -> None:
         """Time update over dt (min) with the applied rate u (mg/min) held."""
         d = self._disc.get(dt)
         if d is None:
             ad, bd = zoh_cached(self.model.A, self.model.B, dt)
-            d = self._disc[dt] = (np.ascontiguousarray(ad.T), bd)
-        self.x = self.x @ d[0] + np.multiply.outer(u, d[1])
+            d = self._disc[dt] = (np.ascontiguousarray(ad), np.ascontiguousarray(bd[:, None]))
+        self.xt = d[0] @ self.xt + d[1] * u
 
 
 class FilterpyKF:
@@ -78,6 +89,11 @@ class FilterpyKF:
     @x.setter
     def x(self, value) -> None:
         self.kf.x = np.asarray(value, dtype=float).reshape(4, 1).copy()
+
+    @property
+    def xt(self) -> np.ndarray:
+        """Estimate as (4, 1), the lanes-last layout of SteadyStateKF.xt."""
+        return self.kf.x
 
     def update(self, z) -> None:
         self.kf.update(np.array([[float(np.asarray(z).reshape(-1)[0])]]))

@@ -28,6 +28,7 @@ class LQGController(Controller):
         n = self.n
         self.model = model
         self.Kc = np.broadcast_to(np.asarray(Kc, dtype=float), (n, 4)).copy()
+        self._KcT = np.ascontiguousarray(self.Kc.T)
         self.KI = np.broadcast_to(np.asarray(KI, dtype=float), (n,)).copy()
         self.kind = "ilqg" if np.all(self.KI != 0) else "lqg"
         if estimator.n != n:
@@ -107,16 +108,13 @@ class LQGController(Controller):
     def update(self, y, y_sp, fresh: bool = True) -> np.ndarray:
         y = np.asarray(y, dtype=float)
         _, _, cx, ff = self._setpoint(y_sp)
-        if self.feedthrough:
-            if fresh:
-                self.est.update(y - y_sp + cx)
-            u_c = ff - np.einsum("ij,ij->i", self.Kc, self.est.x) + self.KI * self.z
-        else:
-            # the paper's continuous filter has no direct feed-through: the output
-            # at t_k uses the estimate from samples before t_k (the prior)
-            u_c = ff - np.einsum("ij,ij->i", self.Kc, self.est.x) + self.KI * self.z
-            if fresh:
-                self.est.update(y - y_sp + cx)
+        if self.feedthrough and fresh:
+            self.est.update(y - y_sp + cx)
+        # u_c = u_sp - K_C (x_hat - x_sp) + K_I z (eq. 13); without feed-through (the
+        # paper's continuous filter) x_hat is the prior: samples before t_k only
+        u_c = ff - np.einsum("in,in->n", self._KcT, self.est.xt) + self.KI * self.z
+        if fresh and not self.feedthrough:
+            self.est.update(y - y_sp + cx)
         self.e = y_sp - y
         self._anti_windup(u_c)
         self.u_c = u_c
@@ -129,10 +127,11 @@ class LQGController(Controller):
         # u_c - K_I z (a self-contained LQG with the integral action and the
         # saturation outside it), the applied rate while not engaged.
         # While not engaged (induction, hold, fall-back, manual) the estimator sees the rate given.
+        kiz = self.KI * self.z
         if self.kf_input == "lqg":
-            u_kf = np.where(self.engaged, self.u_c - self.KI * self.z, u)
+            u_kf = np.where(self.engaged, self.u_c - kiz, u)
         elif self.kf_input == "applied-integral":
-            u_kf = np.where(self.engaged, u - self.KI * self.z, u)
+            u_kf = np.where(self.engaged, u - kiz, u)
         else:
             u_kf = u
         self._integrate(dt, integrate)

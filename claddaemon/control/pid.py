@@ -32,6 +32,7 @@ class PIDController(Controller):
         self.kd_tf = self.Kd / self.Tf
         self.u_o = np.broadcast_to(np.asarray(u_o, dtype=float), (n,)).copy()
         self.xf = np.full(n, np.nan)  # derivative filter state (marker units)
+        self._xf_unset = True
         self.y = np.zeros(n)
         self._decay: dict[float, np.ndarray] = {}
 
@@ -44,10 +45,17 @@ class PIDController(Controller):
     def reset(self, u) -> None:
         super().reset(u)
         self.xf[:] = np.nan
+        self._xf_unset = True
+
+    def load_state(self, state: dict) -> None:
+        super().load_state(state)
+        self._xf_unset = True
 
     def update(self, y, y_sp, fresh: bool = True) -> np.ndarray:
         y = np.asarray(y, dtype=float)
-        self.xf = np.where(np.isnan(self.xf), y, self.xf)
+        if self._xf_unset:  # the derivative filter starts at the first sample
+            self.xf = np.where(np.isnan(self.xf), y, self.xf)
+            self._xf_unset = bool(np.isnan(self.xf).any())
         self.y = y
         self.e = y_sp - y
         u_c = self.u_o + self.Kp * self.e + self.Ki * self.z - self.kd_tf * (y - self.xf)
