@@ -64,6 +64,48 @@ def test_pid_anti_windup_stops_integration_outside_the_rate_range():
     assert zs[-1] < 0.7 * 50 / 12  # what it would be without anti-windup
 
 
+def _wind(pid, y, n=50):
+    zs = []
+    for _ in range(n):
+        u_c = pid.update(np.array([y]), 0.8)
+        pid.propagate(saturate(u_c, 20.0), 1 / 12)
+        zs.append(pid.z[0])
+    return zs
+
+
+def test_anti_windup_none_keeps_integrating_under_saturation():
+    pid = PIDController(10.0, 5.0, 0.0, 0.0, 5.0, [20.0], anti_windup="none")
+    pid.engage()
+    zs = _wind(pid, 0.1)
+    assert not pid.windup[0]
+    assert zs[-1] == pytest.approx(0.7 * 50 / 12)  # the integral of e, saturation or not
+
+
+def test_anti_windup_conditional_freezes_only_when_the_error_drives_further_into_saturation():
+    pid = PIDController(10.0, 5.0, 0.0, 0.0, 5.0, [20.0], anti_windup="conditional")
+    pid.engage()
+    zs = _wind(pid, 0.1)  # below the set point at u_max: frozen, as with clamp
+    assert pid.windup[0] and zs[-1] == zs[-10] and zs[-1] < 1.6 + 0.7 / 12 + 1e-12
+    # y just above the set point with the integral high: u_c = 5 - 0.1 + 5 z is still
+    # >= u_max, but the error now pulls the output back into range, so the integrator
+    # runs (clamp would not)
+    z0 = pid.z[0] = 3.5
+    u_c = pid.update(np.array([0.81]), 0.8)
+    assert u_c[0] >= 20.0 and not pid.windup[0]
+    pid.propagate(saturate(u_c, 20.0), 1 / 12)
+    assert pid.z[0] == pytest.approx(z0 - 0.01 / 12)
+    clamp = PIDController(10.0, 5.0, 0.0, 0.0, 5.0, [20.0])
+    clamp.engage()
+    clamp.z[:] = z0
+    clamp.update(np.array([0.81]), 0.8)
+    assert clamp.windup[0]
+
+
+def test_unknown_anti_windup_is_refused_with_the_choices():
+    with pytest.raises(ValueError, match="clamp"):
+        PIDController(1.0, 1.0, 0.0, 0.0, 5.0, [20.0], anti_windup="back-calculation")
+
+
 def test_integrator_runs_inside_range_and_bumpless_transfer_matches_rate():
     [(ctrl, _)] = build_controllers([ControllerDesign("ilqg", 1e6, 1.0)], 5 / 60, 5 / 60, 1e-6, [79.5], BASIS)
     ctrl.engage()

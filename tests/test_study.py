@@ -52,6 +52,46 @@ def test_ilqg_rho_1e13_removes_lqg_bias_at_low_noise(table, Tu):
     assert ilqg["bias_min"] > lqg["bias_min"] + 3.0  # the worst patient's bias is mostly removed
 
 
+@pytest.mark.xfail(strict=True, reason="known deviation, docs/reproduction.md: with the paper's anti-windup the "
+                   "noise-driven bang-bang saturation of the rho=1e13 loop freezes the integrator mostly while y is "
+                   "above the set point; median bias +1.7 % (5 s) / +2.2 % (10 s). strict: a fix must update the docs")
+@pytest.mark.parametrize("Tu", [5.0, 10.0])
+def test_ilqg_rho_1e13_unbiased_at_high_noise(table, Tu):
+    assert abs(table[("ilqg", 1e13, 10.0, Tu, 1e-4)]["bias_med"]) < 1.5
+
+
+@pytest.mark.parametrize("Tu", [5.0, 10.0])
+def test_the_anti_windup_is_what_biases_ilqg_rho_1e13_at_high_noise(Tu):
+    pats = load_cohort()
+    lanes = [Lane(p, PAPER_DESIGNS[3], 1e-4) for p in pats]
+    bias = {}
+    for aw in ("clamp", "none"):
+        r = run_lanes(lanes, PAPER, Timing(Tu, None, 1e-4), 0, DesignBasis(anti_windup=aw), traces=False)
+        bias[aw] = float(np.median(r.metrics["bias"]))
+    assert abs(bias["none"]) < 0.5
+    assert bias["clamp"] > bias["none"] + 1.0
+
+
+def test_paper_findings_report_what_holds_and_only_what_applies():
+    from claddaemon.study.paper import findings_markdown, paper_findings
+
+    def row(c, rho, KI, inacc, bias, u=(6.0, 5.9, 6.1)):
+        return {"controller": c, "rho": rho, "KI": KI, "Tu_s": 5.0, "V": 1e-4, "inacc_med": inacc, "inacc_min": inacc,
+                "inacc_max": inacc, "bias_med": bias, "bias_min": bias, "bias_max": bias, "uavg_med": u[0],
+                "uavg_min": u[1], "uavg_max": u[2]}
+
+    rows = [row("pid", "", "", 3.2, 0.1), row("lqg", 1e13, "", 3.9, -0.2), row("ilqg", 1e13, 10.0, 3.7, 1.7),
+            row("lqg", 1e6, "", 7.8, -7.7, (5.9, 5.85, 5.9))]
+    f = {name: (ok, detail) for name, ok, detail in paper_findings(rows)}
+    assert len(f) == 4
+    assert f["T_u 5 s, V 0.0001: median inaccuracy PID < ILQG(1e13) < LQG(1e13)"] == (True, "3.20 < 3.70 < 3.90")
+    assert f["T_u 5 s, V 0.0001: ILQG(rho 1e+13, K_I 10) |median bias| < 1.5 %"] == (False, "+1.70 %")
+    assert f["T_u 5 s, V 0.0001: PID |median bias| < 1.5 %"][0]
+    assert f["T_u 5 s, V 0.0001: LQG(1e6) median bias <= -5 %, u_avg spread < 5 % of median"][0]
+    assert "3 of 4 hold" in findings_markdown(paper_findings(rows))
+    assert paper_findings([row("pid", "", "", 3.2, 2.0)]) == [("T_u 5 s, V 0.0001: PID |median bias| < 1.5 %", False, "+2.00 %")]
+
+
 def test_a_single_session_rerun_alone_equals_its_lane_in_a_batch():
     pats = [NOMINAL] + load_cohort()[:4]
     sc = PAPER.replace(duration_min=60.0)
@@ -110,6 +150,8 @@ def test_study_cli_writes_every_output(tmp_path):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (out / name).stat().st_size > 10000, name
     md = (out / "table1.md").read_text()
     assert md.count("\n| pid |") == 2 and md.count("\n| ilqg |") == 2
+    assert "## The paper's findings on this run:" in md and "ILQG(rho 1e+06, K_I 1) |median bias| < 1.5 %" in md
+    assert "paper's findings:" in r.stderr
     design = json.loads((out / "design.json").read_text())
     assert {"pid", "lqg"} <= set(next(iter(design.values())))
     bad = subprocess.run([sys.executable, "-m", "claddaemon.cli", "study", "run", "--out", str(out), "--design",

@@ -10,7 +10,8 @@ shape (n,).  One control tick is:
 `fresh` False means the marker sample is the held old one (no new
 information: estimators skip their update).  Integrators accumulate only
 while engaged (closed loop) and not wound up: the paper's anti-windup sets the
-integrator input to zero whenever u_c is outside [0, u_max] (Sec. 3.1).
+integrator input to zero whenever u_c is outside [0, u_max] (Sec. 3.1;
+`anti_windup` "clamp", the default and the daemon's).
 """
 
 from __future__ import annotations
@@ -24,7 +25,12 @@ class Controller(abc.ABC):
     kind: str
     n: int
 
-    def __init__(self, u_max: np.ndarray):
+    ANTI_WINDUP = ("clamp", "none", "conditional")
+
+    def __init__(self, u_max: np.ndarray, anti_windup: str = "clamp"):
+        if anti_windup not in self.ANTI_WINDUP:
+            raise ValueError(f"anti_windup must be one of {self.ANTI_WINDUP}, not {anti_windup!r}")
+        self.anti_windup = anti_windup
         self.u_max = np.asarray(u_max, dtype=float)
         self.n = self.u_max.shape[0]
         self.z = np.zeros(self.n)  # integrator state
@@ -81,7 +87,19 @@ class Controller(abc.ABC):
         return bool(np.all(np.isfinite(self.z)) and np.all(np.isfinite(self.u_c)))
 
     def _anti_windup(self, u_c: np.ndarray) -> None:
-        self.windup = (u_c <= 0.0) | (u_c >= self.u_max)
+        """Set `windup` (integrator input zero over the coming interval) from u_c at the tick.
+
+        "clamp" is the paper's rule (Sec. 3.1): u_c outside [0, u_max].  The study
+        may compare two others (docs/reproduction.md): "none" (the integrator always
+        runs) and "conditional" (frozen only while the error drives u_c further
+        into saturation).  The daemon always uses "clamp".
+        """
+        if self.anti_windup == "clamp":
+            self.windup = (u_c <= 0.0) | (u_c >= self.u_max)
+        elif self.anti_windup == "none":
+            self.windup = np.zeros(self.n, dtype=bool)
+        else:
+            self.windup = ((u_c <= 0.0) & (self.e < 0.0)) | ((u_c >= self.u_max) & (self.e > 0.0))
 
     def _integrate(self, dt: float, integrate) -> None:
         on = self.engaged > self.windup  # engaged and not wound up (bools)

@@ -76,6 +76,9 @@ class DesignBasis:
     # bang-bang saturation.  0.2 rad/min reproduces the paper's PID rows
     # (docs/reproduction.md), so it is the default.
     pid_wc: float | None = 0.2
+    # integrator anti-windup of PID and ILQG: "clamp" is the paper's (Sec. 3.1);
+    # "none" and "conditional" exist to study its effect (docs/reproduction.md)
+    anti_windup: str = "clamp"
 
     @functools.cached_property
     def model(self) -> LinearModel:
@@ -119,7 +122,7 @@ def build_controllers(designs: list[ControllerDesign], Tu: float, Ty: float, V, 
     lqg_lanes = [i for i, d in enumerate(designs) if d.kind != "pid"]
     if pid_lanes:
         t = pid_tuning(basis, Tu)
-        ctrl = PIDController(t.Kp, t.Ki, t.Kd, t.Tf, basis.model.u_o, u_max[pid_lanes])
+        ctrl = PIDController(t.Kp, t.Ki, t.Kd, t.Tf, basis.model.u_o, u_max[pid_lanes], basis.anti_windup)
         out.append((ctrl, _index(pid_lanes)))
     if lqg_lanes:
         ds = [lqg_design(basis, designs[i].rho, designs[i].KI, float(V[i]), T_update) for i in lqg_lanes]
@@ -133,7 +136,8 @@ def build_controllers(designs: list[ControllerDesign], Tu: float, Ty: float, V, 
             est = FilterpyKF(basis.model, ds[0].W, ds[0].Rd, ds[0].P_prior)
         else:
             raise ValueError(f"estimator must be 'steady' or 'filterpy', not {estimator!r}")
-        out.append((LQGController(basis.model, Kc, KI, est, u_max[lqg_lanes], basis.kf_input, basis.feedthrough), _index(lqg_lanes)))
+        out.append((LQGController(basis.model, Kc, KI, est, u_max[lqg_lanes], basis.kf_input, basis.feedthrough,
+                                  basis.anti_windup), _index(lqg_lanes)))
     return out
 
 

@@ -19,10 +19,11 @@ from .base import Controller
 class LQGController(Controller):
     kind = "lqg"
 
-    def __init__(self, model: LinearModel, Kc, KI, estimator, u_max, kf_input: str = "applied", feedthrough: bool = False):
-        super().__init__(u_max)
+    def __init__(self, model: LinearModel, Kc, KI, estimator, u_max, kf_input: str = "applied", feedthrough: bool = False,
+                 anti_windup: str = "clamp"):
+        super().__init__(u_max, anti_windup)
         if kf_input not in ("applied", "lqg", "applied-integral"):
-            raise ValueError(f"kf_input must be 'applied' or 'lqg', not {kf_input!r}")
+            raise ValueError(f"kf_input must be 'applied', 'applied-integral' or 'lqg', not {kf_input!r}")
         self.kf_input = kf_input
         self.feedthrough = feedthrough
         n = self.n

@@ -19,8 +19,8 @@ from .base import Controller
 class PIDController(Controller):
     kind = "pid"
 
-    def __init__(self, Kp, Ki, Kd, Tf, u_o, u_max):
-        super().__init__(u_max)
+    def __init__(self, Kp, Ki, Kd, Tf, u_o, u_max, anti_windup: str = "clamp"):
+        super().__init__(u_max, anti_windup)
         n = self.n
         self.Kp = np.broadcast_to(np.asarray(Kp, dtype=float), (n,)).copy()
         self.Ki = np.broadcast_to(np.asarray(Ki, dtype=float), (n,)).copy()

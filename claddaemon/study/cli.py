@@ -10,7 +10,7 @@ from ..cohort import CohortError, load_cohort
 from ..control.design import KINDS, PAPER_DESIGNS, ControllerDesign, DesignBasis
 from ..model import NOMINAL
 from ..scenario import PAPER, ScenarioError, load_scenario
-from .paper import PAPER_TUS, PAPER_VS, write_outputs
+from .paper import PAPER_TUS, PAPER_VS, paper_findings, write_outputs
 from .runner import Progress, run_study
 
 
@@ -40,6 +40,9 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--q-reading", choices=["scalar", "component"], default="scalar", help="diag(Q) reading (FACTS 3)")
         q.add_argument("--kf-input", choices=["applied", "applied-integral", "lqg"], default="applied-integral",
                        help="estimator input for LQG/ILQG (docs/reproduction.md)")
+        q.add_argument("--anti-windup", choices=["clamp", "none", "conditional"], default="clamp",
+                       help="integrator anti-windup of PID and ILQG: clamp = the paper's (default); "
+                            "none, conditional: to study its effect (docs/reproduction.md)")
         if name == "run":
             q.add_argument("--design", type=_design, action="append", metavar="SPEC",
                            help="pid | lqg:RHO | ilqg:RHO:KI (repeatable; default: the paper's five)")
@@ -64,7 +67,8 @@ def main(argv=None) -> int:
         Tus = a.Tu or Tus
         Vs = a.V or Vs
         Ty = a.Ty
-    basis = DesignBasis(q_reading=a.q_reading, noise_model=scenario.noise_model, kf_input=a.kf_input)
+    basis = DesignBasis(q_reading=a.q_reading, noise_model=scenario.noise_model, kf_input=a.kf_input,
+                        anti_windup=a.anti_windup)
     patients = [NOMINAL] + cohort
     n = len(designs) * len(Tus) * len(Vs) * len(patients)
     print(f"{n} sessions: {len(designs)} designs x T_u {Tus} s x V {Vs} x {len(patients)} patients "
@@ -75,6 +79,11 @@ def main(argv=None) -> int:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
     paths = write_outputs(res, a.out, basis, figures=not a.no_figures)
+    found = paper_findings(res.table_rows())
+    if found:
+        failed = [f"{name} ({detail})" for name, ok, detail in found if not ok]
+        print(f"paper's findings: {len(found) - len(failed)} of {len(found)} hold (table1.md)"
+              + "".join(f"\n  does not hold: {f}" for f in failed), file=sys.stderr)
     print(f"simulated {res.patient_steps} patient-steps in {res.sim_seconds:.2f} s "
           f"({1e6 * res.sim_seconds / res.patient_steps:.3f} us per patient-step)", file=sys.stderr)
     for name, p in paths.items():

@@ -58,6 +58,50 @@ def table1_markdown(rows: list[dict]) -> str:
             "so u_avg is higher.\n\n" + "\n".join(lines) + "\n")
 
 
+def paper_findings(rows: list[dict]) -> list[tuple[str, bool, str]]:
+    """The paper's findings (Sec. 3.3) checked on table rows: [(finding, holds, our numbers)].
+
+    Only findings whose rows are present are checked, so a custom grid gets the
+    ones that apply.  Thresholds are those of the reproduction criteria:
+    median inaccuracy PID < ILQG (rho 1e13) < LQG (rho 1e13) per (T_u, V);
+    LQG rho 1e6 median bias <= -5 % with u_avg max - min < 5 % of the median;
+    |median bias| < 1.5 % for every PID and ILQG row.
+    """
+    t = {_key(r): r for r in rows}
+    out = []
+    cells = sorted({(k[3], k[4]) for k in t})
+    for Tu, V in cells:
+        pid, il, lq = (t.get((c, rho, ki, Tu, V)) for c, rho, ki in (("pid", None, None), ("ilqg", 1e13, 10.0), ("lqg", 1e13, None)))
+        if pid and il and lq:
+            a, b, c = pid["inacc_med"], il["inacc_med"], lq["inacc_med"]
+            out.append((f"T_u {Tu:g} s, V {V:g}: median inaccuracy PID < ILQG(1e13) < LQG(1e13)", a < b < c,
+                        f"{a:.2f} < {b:.2f} < {c:.2f}"))
+        r = t.get(("lqg", 1e6, None, Tu, V))
+        if r:
+            spread = r["uavg_max"] - r["uavg_min"]
+            out.append((f"T_u {Tu:g} s, V {V:g}: LQG(1e6) median bias <= -5 %, u_avg spread < 5 % of median",
+                        r["bias_med"] <= -5.0 and spread < 0.05 * r["uavg_med"],
+                        f"bias {r['bias_med']:.2f} %, spread {100 * spread / r['uavg_med']:.1f} %"))
+    for k, r in t.items():
+        if k[0] in ("pid", "ilqg"):
+            name = "PID" if k[0] == "pid" else f"ILQG(rho {k[1]:g}, K_I {k[2]:g})"
+            out.append((f"T_u {k[3]:g} s, V {k[4]:g}: {name} |median bias| < 1.5 %", abs(r["bias_med"]) < 1.5,
+                        f"{r['bias_med']:+.2f} %"))
+    return out
+
+
+def findings_markdown(findings: list[tuple[str, bool, str]]) -> str:
+    if not findings:
+        return ""
+    held = sum(ok for _, ok, _ in findings)
+    lines = [f"\n## The paper's findings on this run: {held} of {len(findings)} hold\n",
+             "| finding | holds | ours |", "|---|---|---|"]
+    lines += [f"| {name} | {'yes' if ok else '**no**'} | {detail} |" for name, ok, detail in findings]
+    if held < len(findings):
+        lines.append("\nWhere and why findings fail is discussed in docs/reproduction.md.")
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool = True) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     rows = res.table_rows()
@@ -65,7 +109,7 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
              "design.json": out / "design.json"}
     write_csv(paths["table1.csv"], rows, TABLE_COLUMNS)
     write_csv(paths["sessions.csv"], res.session_rows(), SESSION_COLUMNS)
-    paths["table1.md"].write_text(table1_markdown(rows))
+    paths["table1.md"].write_text(table1_markdown(rows) + findings_markdown(paper_findings(rows)))
     designs = {}
     for g in res.groups:
         for V in sorted({ln.V for ln in g.lanes}):
