@@ -903,6 +903,7 @@ configs = st.builds(
     ramp_per_min=st.sampled_from([None, 0.2]),
     pump_failures_to_stop=st.integers(1, 3),
     on_exit=st.sampled_from(["stop", "hold"]),
+    induction_handover=st.sampled_from(["direct", "bumpless"]),
 )
 
 
@@ -913,7 +914,7 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
     s = SafetySupervisor(cfg, U_MAX, ff)
     t = 0.0
     u_prev, prev_mode = 0.0, "stopped"
-    commanded = False
+    commanded = handover = False
     history: list[tuple[float, float]] = []  # (t, dose)
     recent: list[MarkerVerdict] = []
     run_at_umax = 0.0
@@ -921,10 +922,13 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
         if kind != "tick":
             if kind == "start_induction":
                 ok, reason = s.start_induction(t, arg)
+                handover = False
             elif kind == "end_induction":
                 ok, reason = s.end_induction(t)
+                handover = ok and reason == "closed loop"  # direct handover to auto
             else:
                 ok, reason = s.command(t, kind, arg)
+                handover = False
             assert isinstance(ok, bool) and isinstance(reason, str) and reason
             commanded = True
             continue
@@ -953,9 +957,19 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
             assert d.u <= cfg.fallback_cap_frac * U_MAX + 1e-12
             if cfg.fallback_policy == "stop":
                 assert d.u == 0.0
-        # bumpless re-engage, only after N consecutive new valid samples
+        # closed loop starts only after N consecutive new valid samples: at the end of induction
+        # with the direct handover (the paper: controller engaged, integrators from zero), else
+        # by a bumpless re-engage
         if d.mode == "auto" and prev_mode != "auto":
-            assert d.reengage
+            assert d.reengage != handover
+            if handover:
+                assert cfg.induction_handover == "direct"
+                tail = []
+                for v in reversed(recent[:-1]):  # the samples before end_induction
+                    if not v.valid:
+                        break
+                    tail.append(v)
+                assert sum(v.new for v in tail) >= cfg.good_samples_to_resume
         if d.reengage:
             assert d.mode == "auto" and (prev_mode != "auto" or commanded) and d.u <= u_prev + 1e-12
             n = cfg.good_samples_to_resume
@@ -976,7 +990,7 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
         json.dumps([a.to_dict() for a in d.alarms], allow_nan=False)
         json.dumps(d.events, allow_nan=False)
 
-        u_prev, prev_mode, commanded = d.u, d.mode, False
+        u_prev, prev_mode, commanded, handover = d.u, d.mode, False, False
         t += dt
     st_ = json.loads(json.dumps(s.state_dict(), allow_nan=False))
     s2 = SafetySupervisor.from_state(cfg, U_MAX, ff, st_)
