@@ -836,9 +836,10 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
                         seen = False  # nothing published since the restart: MISSING
                     expect[j] = (not seen) or not abs(t[i] - t_last) <= limit
                 elif kind == "frozen":
-                    # identical new samples in a row: the last one before the window, then one per tick; a
-                    # restart forgets the run (the validator state is not persisted)
-                    run_len = (0 if cond[i] == "missing" else 1) if is_restart[i] else run_len + 1
+                    # identical new samples in a row: the last one before the window, then one per tick
+                    # the daemon sees; the run survives a restart (the validator state is recorded), and a
+                    # tick with no sample yet after a restart (zenoh: MISSING) adds nothing
+                    run_len = run_len if cond[i] == "missing" else run_len + 1
                     expect[j] = run_len >= sc.frozen_n
                 else:
                     expect[j] = True

@@ -347,6 +347,24 @@ def test_marker_frozen_tolerance_and_nan_reset():
     assert [v.condition for v in vs] == [None, None, MarkerCondition.NAN, None, None]
 
 
+def test_marker_validator_state_round_trips_through_json_and_continues_the_run():
+    val = MarkerValidator(CFG)
+    _feed(val, [0.5] * 7)
+    state = json.loads(json.dumps(val.state_dict(), allow_nan=False))
+    assert state["run"] == 7
+    again = MarkerValidator(CFG)
+    again.load_state(state)
+    vs = _feed(again, [0.5] * 5, seq0=7)
+    assert all(v.valid for v in vs[:4]) and vs[4].condition == MarkerCondition.FROZEN  # 12th identical sample
+    nan = MarkerValidator(CFG)
+    _feed(nan, [math.nan])
+    assert json.dumps(nan.state_dict(), allow_nan=False)  # a NaN last value is stored as null
+    for bad in ({}, {"last_key": [1], "last_value": 0.5, "run": 3}, {"last_key": None, "last_value": 0.5, "run": -1},
+                {"last_key": None, "last_value": "x", "run": 1}, {"last_key": None, "last_value": None, "run": True}):
+        with pytest.raises(ValueError, match="marker validator state"):
+            MarkerValidator(CFG).load_state(bad)
+
+
 def test_marker_seq_restart_is_a_new_sample():
     val = MarkerValidator(CFG)
     assert val.check(1.0, MarkerSample(1.0, 0.5, seq=40)).new

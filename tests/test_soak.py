@@ -178,6 +178,45 @@ def test_marker_faults_detected_at_the_predicted_tick_then_hold_fallback_and_bum
     assert _check(cfg.output.record) == []
 
 
+def _crash_copy(db: Path, dst: Path, k_last: int) -> None:
+    """dst = the record as a SIGKILL right after tick k_last would have left it (WAL: a committed prefix)."""
+    shutil.copy(db, dst)
+    con = sqlite3.connect(dst)
+    with con:
+        t_last = con.execute("SELECT t_min FROM ticks WHERE k = ?", (k_last,)).fetchone()[0]
+        con.execute("DELETE FROM ticks WHERE k > ?", (k_last,))
+        con.execute("DELETE FROM events WHERE t_min > ?", (t_last,))
+        con.execute("DELETE FROM device_messages WHERE t_min > ?", (t_last,))
+        con.execute("UPDATE session SET ended_wall = NULL, summary_json = NULL, status = 'running'")
+    con.close()
+
+
+def test_a_frozen_marker_stays_counted_across_a_crash(tmp_path):
+    """H7 across a restart: the validator's run of identical samples is recorded with each tick, so a
+    daemon that crashes half-way through a frozen run detects it at the same tick as one that does not
+    (a fresh validator would count from 1 again and let frozen_n more samples through)."""
+    frozen_n = 30
+    f = [{"kind": "frozen", "t_start": 42.01, "t_end": 55.0}]
+    cfg = _cfg(tmp_path, 60.0, faults=f, safety={"frozen_n": frozen_n})
+    code, _, tk, _ = _run(cfg)
+    assert code == 0
+    kd = _k(42.01) + frozen_n - 2  # the last good sample plus frozen_n - 1 repeats
+    assert tk[kd - 1]["y_valid"] and not tk[kd]["y_valid"]
+    crashed = tmp_path / "crashed.db"
+    k_crash = _k(42.01) + frozen_n // 2
+    _crash_copy(Path(cfg.output.record), crashed, k_crash)
+    assert tk[k_crash]["extra"]["val"]["run"] == k_crash - _k(42.01) + 2
+    cfg.set("output", "record", str(crashed))
+    code, summary, tk2, ev2 = _run(cfg)
+    assert code == 0 and summary["resumed"]
+    assert [t["k"] for t in tk2] == list(range(len(tk)))
+    valid = [t["y_valid"] for t in tk2]
+    assert all(valid[k_crash + 1:kd]) and not valid[kd]
+    [e] = _at(ev2, kd, "marker_invalid")
+    assert e["message"].startswith("frozen") and f"{frozen_n} identical" in e["message"]
+    assert _check(crashed) == []
+
+
 def test_no_marker_at_all_is_missing_and_nothing_is_added(tmp_path):
     """H1: a monitor that never delivers: MISSING from the first tick; induction is the operator's (exempt),
     after it the supervisor holds, falls back and never increases the rate."""

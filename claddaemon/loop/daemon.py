@@ -183,6 +183,8 @@ class ControlLoop:
         extra = last_tick.get("extra") or {}
         if "ctrl" in extra:
             self.ctrl.load_state(extra["ctrl"])
+        if "val" in extra:  # the marker validator: a frozen marker stays counted across the crash
+            self.validator.load_state(extra["val"])
         self.u_applied = float(last_tick["u"] or 0.0)
         self.mode = self.sup.mode
         self._k_prev = int(last_tick["k"])
@@ -353,7 +355,8 @@ class ControlLoop:
         wall = time.time()
         if self.record is not None:
             extra = {"tel": tel, "ctrl": self.ctrl.state_dict(), "sup": self.sup.state_dict(include_ring=False),
-                     "operator_sp": self._operator_set_point, "pump_ok": self.pump_ok}
+                     "val": self.validator.state_dict(), "operator_sp": self._operator_set_point,
+                     "pump_ok": self.pump_ok}
             self.record.tick(k, t, wall, y, valid, y_sp, u_c, u, mode, extra)
         if self.telemetry is not None:
             self.telemetry.log_tick(t, wall, y, y_sp, u_c, u, mode, xhat=tel.get("xhat"), integrator=tel.get("integrator"))

@@ -107,6 +107,24 @@ class MarkerValidator:
             )
         return MarkerVerdict(True, None, sample, new, "")
 
+    def state_dict(self) -> dict:
+        """What a restarted daemon needs to continue (the frozen run survives a crash), as JSON."""
+        k, v = self._last_key, self._last_value
+        return {"last_key": None if k is None else [int(k[0]), float(k[1])],
+                "last_value": v if v is not None and math.isfinite(v) else None, "run": int(self._run)}
+
+    def load_state(self, state: dict) -> None:
+        """Restore state_dict(); ValueError naming the field if it does not fit."""
+        try:
+            k, v, run = state["last_key"], state["last_value"], state["run"]
+            key = None if k is None else (int(k[0]), float(k[1]))
+            value = None if v is None else float(v)
+            if isinstance(run, bool) or not isinstance(run, int) or run < 0:
+                raise ValueError(f"run {run!r} is not a count")
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise ValueError(f"marker validator state {state!r}: {e}") from None
+        self._last_key, self._last_value, self._run = key, value, run
+
     @staticmethod
     def _bad(cond: MarkerCondition, sample: MarkerSample, new: bool, detail: str) -> MarkerVerdict:
         return MarkerVerdict(False, cond, sample, new, detail)
