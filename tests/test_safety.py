@@ -940,13 +940,12 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
         if kind != "tick":
             if kind == "start_induction":
                 ok, reason = s.start_induction(t, arg)
-                handover = False
             elif kind == "end_induction":
                 ok, reason = s.end_induction(t)
-                handover = ok and reason == "closed loop"  # direct handover to auto
             else:
                 ok, reason = s.command(t, kind, arg)
-                handover = False
+            # auto entered by the direct induction handover (and still auto after later commands)
+            handover = ((kind == "end_induction" and ok and reason == "closed loop") or handover) and s.mode == "auto"
             assert isinstance(ok, bool) and isinstance(reason, str) and reason
             commanded = True
             continue

@@ -523,13 +523,21 @@ def test_two_devices_claiming_one_bed_are_reported(caplog):
             async def main():
                 pump = ZenohPump(ds, "DUP", 5.0)
                 await pump.open()
-                return pump, await pump.status()
+                st, n = await pump.status(), 1
+                # a connected peer's queryable can reach the daemon's routing a little later
+                # (seconds on a loaded machine): ask again until both answer
+                deadline = time.monotonic() + WAIT
+                while pump.duplicates == 0 and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)
+                    st, n = await pump.status(), n + 1
+                return pump, st, n
             # both servers must be connected before the query, else only one is asked
             assert eventually(lambda: len(ds.info.peers_zid()) == 2)
-            pump, st = asyncio.run(main())
+            pump, st, n = asyncio.run(main())
             assert st.rate == 0.0
-            assert eventually(lambda: pump.duplicates == 1)
-            assert a.stats.received + b.stats.received == 2
+            assert eventually(lambda: pump.duplicates >= 1)
+            assert a.stats.received >= 1 and b.stats.received >= 1  # both devices were asked and answered
+            assert a.stats.received + b.stats.received <= 2 * n
     finally:
         ds.close()
         s1.close()
