@@ -19,6 +19,7 @@ The codec (everything above ``BISVistaMonitor``) is pure: no I/O, no clocks, no 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
 import math
@@ -865,10 +866,8 @@ class BISVistaMonitor(MarkerSource):
             self._answered.set()
 
     def _call_loop(self, fn, *args) -> None:
-        try:
+        with contextlib.suppress(RuntimeError):  # loop closed
             self._loop.call_soon_threadsafe(fn, *args)
-        except RuntimeError:  # loop closed
-            pass
 
     # -- reader thread
 
@@ -878,10 +877,8 @@ class BISVistaMonitor(MarkerSource):
         ser = serial.Serial(self.port, self.baud, bytesize=8, parity="N", stopbits=1,
                             timeout=self.read_timeout_s, write_timeout=1.0,
                             xonxoff=False, rtscts=False, dsrdtr=False, exclusive=True)
-        try:
+        with contextlib.suppress(Exception):
             ser.reset_input_buffer()
-        except Exception:
-            pass
         return ser
 
     def _write(self, data: bytes) -> None:
@@ -988,14 +985,10 @@ class BISVistaMonitor(MarkerSource):
                 log.exception("BIS Vista on %s: unexpected error while handling a packet", self.port)
         # stopping
         if self._ser is not None:
-            try:
+            with contextlib.suppress(Exception):
                 self._send_stop()
-            except Exception:
-                pass
-            try:
+            with contextlib.suppress(Exception):
                 self._ser.close()
-            except Exception:
-                pass
             self._ser = None
         self.connected = False
 
@@ -1003,10 +996,8 @@ class BISVistaMonitor(MarkerSource):
         log.warning("BIS Vista: lost %s (%s); reconnecting", self.port, why)
         self.stats["disconnects"] += 1
         self.connected = False
-        try:
+        with contextlib.suppress(Exception):
             self._ser.close()
-        except Exception:
-            pass
         self._ser = None
 
     def _handle(self, ev: Event) -> bool:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import binascii
+import contextlib
 import dataclasses
 import logging
 import math
@@ -936,10 +937,8 @@ class _Req:
             if not fut.done():
                 fut.set_exception(exc) if exc is not None else fut.set_result(result)
 
-        try:
+        with contextlib.suppress(RuntimeError):  # loop closed
             self.loop.call_soon_threadsafe(done)
-        except RuntimeError:  # loop closed
-            pass
 
 
 _CLOSED, _CONNECTING, _CONNECTED, _DISCONNECTED = "closed", "connecting", "connected", "disconnected"
@@ -1105,18 +1104,16 @@ class NE1000Pump(Pump):
             return
         if self._keepalive_task is not None:
             self._keepalive_task.cancel()
-            try:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._keepalive_task
-            except (asyncio.CancelledError, Exception):
-                pass
             self._keepalive_task = None
         if self._state == _CONNECTED and self._safe_active and self._last_status not in MOVING:
-            try:
+            # leaving safe mode is best effort: if it fails, the pump's own safe-mode
+            # time-out still stops it once the keep-alive has ended
+            with contextlib.suppress(DeviceError):
                 r = await self._call("", expect=EXPECT_ACK)
                 if not r.moving and r.alarm is None:
                     await self._call("SAF", "0", expect=EXPECT_ACK)
-            except DeviceError:
-                pass
         self._state = _CLOSED
         self._stop_evt.set()
         self._queue.put(None)
@@ -1370,10 +1367,8 @@ class NE1000Pump(Pump):
     def _close_port(self) -> None:
         ser, self._ser = self._ser, None
         if ser is not None:
-            try:
+            with contextlib.suppress(Exception):
                 ser.close()
-            except Exception:  # noqa: BLE001
-                pass
 
     def _lost(self, exc: BaseException) -> None:
         self._close_port()
@@ -1388,12 +1383,10 @@ class NE1000Pump(Pump):
             delay = self.reconnect_backoff_s[min(attempt, len(self.reconnect_backoff_s) - 1)]
             deadline = time.monotonic() + delay
             while time.monotonic() < deadline and not self._stop_evt.is_set():
-                try:  # fail requests queued while down, promptly
+                with contextlib.suppress(queue.Empty):  # fail requests queued while down, promptly
                     req = self._queue.get(timeout=min(0.05, max(0.0, deadline - time.monotonic())))
                     if req is not None:
                         req._settle(exc=DeviceDisconnected(f"{self._tag()}: link down, reconnecting"))
-                except queue.Empty:
-                    pass
             if self._stop_evt.is_set():
                 return
             attempt += 1

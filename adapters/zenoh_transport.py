@@ -425,10 +425,8 @@ _HAS_DIRECT = _has_direct()
 
 def _post(loop: asyncio.AbstractEventLoop, fn: Callable, *args) -> None:
     """loop.call_soon_threadsafe that tolerates a loop that is already closed."""
-    try:
+    with contextlib.suppress(RuntimeError):  # loop closed: nobody is waiting any more
         loop.call_soon_threadsafe(fn, *args)
-    except RuntimeError:  # loop closed: nobody is waiting any more
-        pass
 
 
 def _settle(fut: asyncio.Future, value=None, exc: BaseException | None = None) -> None:

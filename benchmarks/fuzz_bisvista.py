@@ -22,6 +22,7 @@ A finding is any violated check or unexpected exception; findings are de-duplica
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import sys
@@ -89,15 +90,11 @@ def check_stream(data: bytes) -> None:
 
 def check_whole(data: bytes) -> None:
     for fn in (bv.decode_packet, bv.decode_data, bv.decode_processed_vars, bv.decode_request):
-        try:
+        with contextlib.suppress(bv.CodecError):  # a clean rejection is a pass; anything else is a finding
             fn(data)
-        except bv.CodecError:
-            pass
-    try:
+    with contextlib.suppress(bv.CodecError):
         if len(data) >= 4:
             bv.decode_message(bv.DataMessage(4, data[0] | 0x30 if data[1] & 1 else data[0], 0, data[4:]))
-    except bv.CodecError:
-        pass
 
 
 def check_recover(data: bytes) -> None:

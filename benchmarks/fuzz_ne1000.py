@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import collections
+import contextlib
 import math
 import os
 import random
@@ -109,14 +110,10 @@ def t_single_frame(data: bytes, safe: bool) -> None:
 
 def t_parsers(text: str) -> None:
     for fn in (ne.parse_dis, ne.parse_ver, ne.parse_rate, ne.parse_number):
-        try:
+        with contextlib.suppress(ValueError):  # a clean rejection is a pass; anything else is a finding
             fn(text)
-        except ValueError:
-            pass
-    try:
+    with contextlib.suppress(ne.NE1000ProtocolError):
         ne.parse_request(text.encode("utf-8", "surrogatepass"))
-    except ne.NE1000ProtocolError:
-        pass
 
 
 def t_no_command_as_reply(addr: int, cmd: str, args: str, safe_req: bool, safe_dec: bool) -> None:

@@ -9,6 +9,7 @@ the answer.  Protocol: docs/operator.md.  Python API: `send()`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import getpass
 import json
 import logging
@@ -120,10 +121,8 @@ def send(cmd: str, value: Any = None, *, bed: str = DEFAULT_BED, connect=None,
         return out
     finally:
         if own:
-            try:
+            with contextlib.suppress(Exception):
                 session.close()
-            except Exception:  # noqa: BLE001
-                pass
 
 
 # --------------------------------------------------------------------------

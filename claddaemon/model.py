@@ -240,38 +240,24 @@ class Plant:
         """State (n, 4) in mg (a view: writing to it changes the plant)."""
         return self._xt.T
 
-    @x.setter
-    def x(self, value) -> None:
-        v = np.asarray(value, dtype=float)
-        if v.shape != (self.n, 4):
-            raise ValueError(f"plant state must have shape {(self.n, 4)}, got {v.shape}")
-        self._xt = np.ascontiguousarray(v.T)
-
-    def discretised(self, dt: float):
-        """(Ad, Bd) for step dt (min), cached per dt; Ad is (n, 4, 4), Bd (n, 4)."""
-        return self._discretised_t(dt)[2:]
-
-    def _discretised_t(self, dt: float):
-        """(Ad as (4, 4, n), Bd as (4, n), Ad, Bd): lanes-last copies for advance()."""
-        d = self._disc.get(dt)
-        if d is None:
-            if len(self._disc) > 64:
-                self._disc.clear()
-            ad, bd = zoh(self.A, self.B, dt)
-            d = (np.ascontiguousarray(ad.transpose(1, 2, 0)), np.ascontiguousarray(bd.T), ad, bd)
-            self._disc[dt] = d
+    def _discretised(self, dt: float):
+        """(Ad, Bd) for step dt (min), cached per dt, lanes last: Ad (4, 4, n), Bd (4, n)."""
+        if len(self._disc) > 64:
+            self._disc.clear()
+        ad, bd = zoh(self.A, self.B, dt)
+        d = self._disc[dt] = (np.ascontiguousarray(ad.transpose(1, 2, 0)), np.ascontiguousarray(bd.T))
         return d
 
     def advance(self, u, dt: float) -> None:
         """Integrate over dt (min) with rate u (mg/min, shape (n,)) held constant."""
         if dt <= 0.0:
             return
-        d = self._disc.get(dt) or self._discretised_t(dt)
+        d = self._disc.get(dt) or self._discretised(dt)
         self._xt = np.einsum("ijn,jn->in", d[0], self._xt) + d[1] * np.asarray(u, dtype=float)
 
     def output(self, d=1.0):
         """True marker y (n,) with effect-site output disturbance factor d."""
-        x4 = self._xt[3] if (isinstance(d, float) and d == 1.0) else d * self._xt[3]
+        x4 = d * self._xt[3]
         if self._unit_pd:  # E0 = 0, Emax = 1 (the paper): the same formula with fewer operations
             r = np.power(np.maximum(x4, 0.0) / self.x50, self.gamma)
             return r / (1.0 + r)

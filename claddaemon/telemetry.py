@@ -35,6 +35,7 @@ tick rates every tick is therefore sent at once; accelerated runs are batched.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -303,10 +304,8 @@ class Telemetry:
     def _stop_group(proc: subprocess.Popen) -> None:
         """Stop the process group we started (the viewer and any child of a wrapper)."""
         for sig, wait_s in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 5.0)):
-            try:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(proc.pid, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
             try:
                 proc.wait(timeout=wait_s)
                 return

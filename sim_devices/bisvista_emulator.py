@@ -19,6 +19,7 @@ the fault setters only enqueue, so they never block the caller's event loop.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import os
 import random
@@ -120,10 +121,8 @@ class BISVistaEmulator:
         self._close_pty()
         wake_r, wake_w, self._wake_r, self._wake_w = self._wake_r, self._wake_w, None, None
         for fd in (wake_r, wake_w):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         if self._tmpdir:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
 
@@ -227,10 +226,8 @@ class BISVistaEmulator:
         self._master, self._slave = m, s  # we keep the slave open: no EIO while the host is away
         self.device_path = os.ttyname(s)
         tmp = self.port + ".new"
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         os.symlink(self.device_path, tmp)
         os.replace(tmp, self.port)
         self._dec = bv.StreamDecoder()
@@ -238,15 +235,11 @@ class BISVistaEmulator:
     def _close_pty(self) -> None:
         for fd in (self._master, self._slave):
             if fd is not None:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
         self._master = self._slave = None
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(self.port)
-        except FileNotFoundError:
-            pass
 
     def _do_vanish(self) -> None:
         self._close_pty()
@@ -272,10 +265,8 @@ class BISVistaEmulator:
     def _wake(self) -> None:
         if self._wake_w is None:
             return
-        try:
+        with contextlib.suppress(BlockingIOError, OSError):
             os.write(self._wake_w, b"x")
-        except (BlockingIOError, OSError):
-            pass
 
     # -- internals: I/O thread
 
@@ -294,10 +285,8 @@ class BISVistaEmulator:
             except (OSError, ValueError):
                 readable = []
             if self._wake_r in readable:
-                try:
+                with contextlib.suppress(OSError):
                     os.read(self._wake_r, 4096)
-                except OSError:
-                    pass
             while True:
                 with self._lock:
                     if not self._ctl:

@@ -34,6 +34,7 @@ Usage::
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -159,10 +160,8 @@ class NE1000Emulator:
             self._thread = None
         self._close_pty()
         for fd in (self._wake_r, self._wake_w):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         self._wake_r = self._wake_w = -1
         if self._own_dir:
             shutil.rmtree(self._dir, ignore_errors=True)
@@ -496,10 +495,8 @@ class NE1000Emulator:
         tty.setraw(slave)  # raw from the start: no echo before the driver configures it
         self._master, self._slave = master, slave
         tmp = self.port + ".new"
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         os.symlink(os.ttyname(slave), tmp)
         os.replace(tmp, self.port)
         self._decoder = RequestDecoder(self._decoder.safe)
@@ -509,20 +506,14 @@ class NE1000Emulator:
             fd = getattr(self, name)
             setattr(self, name, None)
             if fd is not None:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(self.port)
-        except FileNotFoundError:
-            pass
 
     def _wake(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             os.write(self._wake_w, b"x")
-        except OSError:
-            pass
 
     def _command(self, what: str, arg=None) -> None:
         """Run an I/O action in the emulator thread (it owns the fds) and wait for it."""
@@ -548,10 +539,8 @@ class NE1000Emulator:
     def _write(self, data: bytes) -> None:
         if self._master is None:
             return
-        try:
+        with contextlib.suppress(OSError):
             os.write(self._master, data)
-        except OSError:
-            pass
 
     def _run(self) -> None:
         while not self._stop.is_set():

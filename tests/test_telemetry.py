@@ -158,9 +158,9 @@ def test_spawn_missing_executable_falls_back_to_off(caplog, monkeypatch):
     assert spy.procs == []
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"),
+                    reason="the no-display check reads DISPLAY / WAYLAND_DISPLAY, which only X11/Wayland (Linux) use")
 def test_spawn_without_display_falls_back_before_starting(caplog, monkeypatch):
-    if not sys.platform.startswith("linux"):
-        pytest.skip("display check is Linux-only")
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     _PopenSpy(monkeypatch, forbid=True)
@@ -207,7 +207,8 @@ def grpc_proxy():
             if Telemetry._listening(port):
                 break
             if proc.poll() is not None:
-                pytest.skip("rerun --serve-grpc did not start")
+                # rerun-sdk is a core dependency: its server not starting is a failure, not a skip
+                pytest.fail(f"{RERUN_BIN} --serve-grpc exited with {proc.returncode} before listening")
             time.sleep(0.05)
         yield port
     finally:
