@@ -28,7 +28,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 
-from adapters.base import DeviceDisconnected, DeviceError, DeviceTimeout, MarkerSample, MarkerSource
+from claddaemon.devices import DeviceDisconnected, DeviceError, DeviceTimeout, MarkerSample, MarkerSource
 
 log = logging.getLogger("claddaemon.adapters.bisvista")
 

@@ -6,7 +6,7 @@ runs as fast as the model.  Same interfaces as the zenoh and serial adapters.
 
 from __future__ import annotations
 
-from .base import MarkerSample, MarkerSource, Pump, PumpStatus, SimClock
+from claddaemon.devices import MarkerSample, MarkerSource, Pump, PumpStatus, SimClock
 
 
 class EmbeddedBed:

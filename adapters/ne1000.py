@@ -6,7 +6,7 @@ Two layers:
   (CRC-16/XMODEM), the pump's 4-digit number format, rate units, status and
   alarm characters, error replies mapped to typed exceptions, and streaming
   decoders that resynchronise on garbage;
-* :class:`NE1000Pump`, an asyncio :class:`adapters.base.Pump` whose serial I/O
+* :class:`NE1000Pump`, an asyncio :class:`claddaemon.devices.Pump` whose serial I/O
   runs in one dedicated worker thread.
 
 Implemented from the protocol facts in shared/docs/PROTOCOLS.md only; our own
@@ -35,7 +35,7 @@ from decimal import ROUND_HALF_EVEN, Decimal
 from fractions import Fraction
 from typing import Callable, Iterable, Union
 
-from adapters.base import (
+from claddaemon.devices import (
     DeviceDisconnected,
     DeviceError,
     DeviceTimeout,

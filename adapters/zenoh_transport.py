@@ -15,7 +15,7 @@ Key expressions, per bed id B (see `BedKeys`)::
     clad/B/ctl/cmd          operator commands (queryable on the daemon; docs/operator.md)
     clad/B/alive/{daemon,monitor,pump,sim}   liveliness tokens
 
-Payloads are UTF-8 JSON objects with ``"v": 1`` (adapters.base.SCHEMA_VERSION),
+Payloads are UTF-8 JSON objects with ``"v": 1`` (claddaemon.devices.SCHEMA_VERSION),
 a ``"kind"`` and a per-sender ``"seq"``; replies echo the request's seq as
 ``"req"``.  Python floats go through ``repr`` (shortest round-trip form), so
 every float arrives bit-for-bit; NaN / ±Infinity are written as the JSON5
@@ -46,7 +46,7 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
-from .base import (
+from claddaemon.devices import (
     SCHEMA_VERSION,
     DeviceDisconnected,
     DeviceError,

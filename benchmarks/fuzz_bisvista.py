@@ -41,7 +41,7 @@ def _load(instrument: bool):
     if instrument:
         import atheris
 
-        import adapters.base  # noqa: F401 - not instrumented
+        import claddaemon.devices  # noqa: F401 - not instrumented
 
         with atheris.instrument_imports(include=["adapters.bisvista"]):
             from adapters import bisvista

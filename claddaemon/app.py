@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from adapters.base import DeviceError
+from claddaemon.devices import DeviceError
 
 from .cohort import find_patient, load_cohort
 from .config import Config, ConfigError

@@ -343,7 +343,7 @@ async def open_ctl_server(cfg, stack: contextlib.AsyncExitStack, loop_) -> CtlSe
     """Serve operator commands for loop_ if `[transport] ctl_listen` is set (None if off).
 
     ConfigError for a bad or wildcard endpoint; DeviceError if it cannot listen."""
-    from adapters.base import DeviceError
+    from claddaemon.devices import DeviceError
 
     from .config import ConfigError
 

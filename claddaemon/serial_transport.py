@@ -33,7 +33,7 @@ import math
 import time
 from typing import Callable
 
-from adapters.base import DeviceDisconnected, DeviceError, MarkerSample, MarkerSource, Pump, PumpStatus
+from claddaemon.devices import DeviceDisconnected, DeviceError, MarkerSample, MarkerSource, Pump, PumpStatus
 
 from .config import Config, ConfigError
 

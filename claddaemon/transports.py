@@ -39,7 +39,7 @@ async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
     try:
         await link.open()
     except Exception as e:
-        from adapters.base import DeviceError
+        from claddaemon.devices import DeviceError
 
         raise DeviceError(f"zenoh bed {bed_id!r} at {connect or [zt.DEFAULT_SERVER_ENDPOINT]}: {e}") from e
     stack.push_async_callback(link.close)

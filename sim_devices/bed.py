@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from adapters.base import DeviceTimeout, MarkerSample, PumpAlarm, PumpStatus
+from claddaemon.devices import DeviceTimeout, MarkerSample, PumpAlarm, PumpStatus
 from claddaemon.control.lqg_design import measurement_variance
 from claddaemon.model import Patient, Plant
 from claddaemon.noise import NoiseStream

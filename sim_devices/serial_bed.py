@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 from adapters import bisvista as bv
 from adapters import ne1000
-from adapters.base import MarkerSample, SimClock
+from claddaemon.devices import MarkerSample, SimClock
 from sim_devices.bed import PUMP_FAULTS, SimBed
 from sim_devices.bisvista_emulator import BISVistaEmulator
 from sim_devices.ne1000_emulator import NE1000Emulator

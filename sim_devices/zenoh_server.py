@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
-from adapters.base import DeviceError, DeviceTimeout, PumpAlarm, PumpStatus
+from claddaemon.devices import DeviceError, DeviceTimeout, PumpAlarm, PumpStatus
 from adapters.zenoh_transport import (
     DEFAULT_SERVER_ENDPOINT,
     K_ADVANCE,

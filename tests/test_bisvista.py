@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from adapters import bisvista as bv
-from adapters.base import DeviceDisconnected, DeviceTimeout
+from claddaemon.devices import DeviceDisconnected, DeviceTimeout
 from sim_devices.bisvista_emulator import BISVistaEmulator
 
 # ---------------------------------------------------------------------------- codec: vectors

@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from adapters import zenoh_transport as zt
-from adapters.base import DeviceError
+from claddaemon.devices import DeviceError
 from claddaemon import ctl
 from claddaemon.config import Config, ConfigError
 from claddaemon.ctl_server import CtlServer, check_listen, ctl_alive_key, ctl_key, open_ctl_server, parse_request

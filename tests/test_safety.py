@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from adapters.base import MarkerSample
+from claddaemon.devices import MarkerSample
 from claddaemon.safety import (
     ALARM_SPECS,
     AUTOMATIC,

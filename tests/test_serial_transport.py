@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from adapters.base import MarkerSample
+from claddaemon.devices import MarkerSample
 from claddaemon import serial_transport
 from claddaemon.app import main_run, run_session
 from claddaemon.config import Config, ConfigError

@@ -24,7 +24,7 @@ if str(ROOT) not in sys.path:
 
 from hypothesis import given, settings, strategies as st  # noqa: E402
 
-from adapters.base import (  # noqa: E402
+from claddaemon.devices import (  # noqa: E402
     SCHEMA_VERSION, DeviceDisconnected, DeviceError, DeviceTimeout, MarkerSample, PumpAlarm, PumpStatus,
 )
 from adapters.zenoh_transport import (  # noqa: E402

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from adapters.base import DeviceError, MarkerSource, Pump, PumpAlarm, PumpStatus, SimClock
+from claddaemon.devices import DeviceError, MarkerSource, Pump, PumpAlarm, PumpStatus, SimClock
 
 from ..control.base import Controller
 from ..session import SessionPlan

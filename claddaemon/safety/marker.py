@@ -9,7 +9,7 @@ import dataclasses
 import enum
 import math
 
-from adapters.base import MarkerSample
+from claddaemon.devices import MarkerSample
 
 from .config import SafetyConfig
 

@@ -14,6 +14,11 @@ import math
 
 SCHEMA_VERSION = 1
 
+__all__ = [
+    "SCHEMA_VERSION", "DeviceError", "DeviceTimeout", "DeviceDisconnected", "PumpAlarm",
+    "MarkerSample", "PumpStatus", "MarkerSource", "Pump", "SimClock",
+]
+
 
 class DeviceError(Exception):
     """A device did not do what it was asked; the message says what and why."""

@@ -1,0 +1,9 @@
+"""Device interfaces the core depends on (the loop never sees a protocol).
+
+Concrete devices (serial drivers, zenoh transport, simulated beds) live in
+``adapters/`` and ``sim_devices/`` and implement these interfaces; the core
+imports only this package.
+"""
+
+from .base import *  # noqa: F401,F403
+from .base import __all__  # noqa: F401
