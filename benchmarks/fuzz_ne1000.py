@@ -1,4 +1,4 @@
-"""Fuzz the NE-1000 codec (adapters/ne1000.py) and print executions and findings.
+"""Fuzz the NE-1000 codec (adapters/ne1000/) and print executions and findings.
 
 Engines:
   atheris     coverage-guided libFuzzer (``pip install atheris``), seeded with valid frames;

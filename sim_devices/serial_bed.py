@@ -1,7 +1,7 @@
 """A SimBed behind an NE-1000 emulator and a BIS Vista emulator on pseudo-terminals.
 
 `claddaemon --sim --transport serial` drives one SimBed through two virtual serial
-ports with the real drivers (adapters/ne1000.py, adapters/bisvista.py):
+ports with the real drivers (adapters/ne1000/, adapters/bisvista.py):
 
 * pump: the NE1000Emulator's ``on_rate(mL/min)`` applies the rate to the bed
   (mg/min = mL/min x concentration) at the bed's current time, from the emulator
