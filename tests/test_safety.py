@@ -25,6 +25,7 @@ from claddaemon.safety import (
     MarkerValidator,
     MarkerVerdict,
     Mode,
+    ModeChange,
     Priority,
     SafetyConfig,
     SafetySupervisor,
@@ -91,7 +92,7 @@ def kinds(d) -> set[str]:
 
 
 def mode_events(d) -> list[tuple[str, str]]:
-    return [(e["from"], e["to"]) for e in d.events if e["type"] == "mode"]
+    return [(e.old, e.new) for e in d.events if isinstance(e, ModeChange)]
 
 
 # =========================================================================== limits
@@ -400,31 +401,31 @@ def test_alarm_specs_priorities_and_latching():
 def test_alarm_non_latched_clears_with_condition():
     m = AlarmManager()
     ev = m.raise_(AlarmKind.MARKER_INVALID, 1.0, "m")
-    assert [e["event"] for e in ev] == ["raised"] and ev[0]["priority"] == "medium"
+    assert [e.event for e in ev] == ["raised"] and ev[0].priority == "medium"
     assert m.raise_(AlarmKind.MARKER_INVALID, 1.1, "m") == []  # no duplicate event
-    assert [e["event"] for e in m.clear(AlarmKind.MARKER_INVALID, 2.0)] == ["cleared"]
+    assert [e.event for e in m.clear(AlarmKind.MARKER_INVALID, 2.0)] == ["cleared"]
     assert m.active() == [] and m.clear(AlarmKind.MARKER_INVALID, 2.1) == []
 
 
 def test_alarm_latched_stays_until_acknowledged():
     m = AlarmManager()
     m.raise_(AlarmKind.FALLBACK, 1.0, "f")
-    assert [e["event"] for e in m.clear(AlarmKind.FALLBACK, 2.0)] == ["condition_cleared"]
+    assert [e.event for e in m.clear(AlarmKind.FALLBACK, 2.0)] == ["condition_cleared"]
     a = m.get(AlarmKind.FALLBACK)
     assert a and not a.condition_active and not a.acknowledged
-    assert [e["event"] for e in m.raise_(AlarmKind.FALLBACK, 3.0, "f2")] == ["reraised"]
+    assert [e.event for e in m.raise_(AlarmKind.FALLBACK, 3.0, "f2")] == ["reraised"]
     m.clear(AlarmKind.FALLBACK, 4.0)
-    assert [e["event"] for e in m.acknowledge(AlarmKind.FALLBACK, 5.0)] == ["acknowledged", "cleared"]
+    assert [e.event for e in m.acknowledge(AlarmKind.FALLBACK, 5.0)] == ["acknowledged", "cleared"]
     assert m.active() == []
 
 
 def test_alarm_ack_while_active_silences_until_cleared():
     m = AlarmManager()
     m.raise_(AlarmKind.PUMP_FAULT, 1.0, "p")
-    assert [e["event"] for e in m.acknowledge("all", 2.0)] == ["acknowledged"]
+    assert [e.event for e in m.acknowledge("all", 2.0)] == ["acknowledged"]
     assert m.get(AlarmKind.PUMP_FAULT).acknowledged
     assert m.acknowledge("all", 2.5) == []  # nothing left to acknowledge
-    assert [e["event"] for e in m.clear(AlarmKind.PUMP_FAULT, 3.0)] == ["cleared"]
+    assert [e.event for e in m.clear(AlarmKind.PUMP_FAULT, 3.0)] == ["cleared"]
 
 
 def test_alarm_order_custom_kinds_and_state():
@@ -589,7 +590,7 @@ def test_feedforward_failure_uses_cap_and_records_it():
     s.command(DT, "mode", "auto")
     d = s.decide(DT, BAD, None, 0.5, True, DT)
     assert d.mode == "fallback" and d.u == pytest.approx(CAP)
-    assert any(e["type"] == "feedforward_error" for e in d.events)
+    assert any(e.type == "feedforward_error" for e in d.events)
 
 
 def test_induction_then_closed_loop_direct_handover_as_in_the_paper():
@@ -788,9 +789,9 @@ def test_refused_commands_say_why(kind, value, reason):
     assert s.command(0.0, kind, value) == (False, reason)
     assert s.state_dict() == before  # a refused command changes nothing
     d = s.decide(0.0, GOOD, None, 0.5, True, DT)
-    cmd = [e for e in d.events if e["type"] == "command"]
+    cmd = [e.to_dict() for e in d.events if e.type == "command"]
     assert cmd and cmd[0]["accepted"] is False and cmd[0]["reason"] == reason
-    json.dumps(d.events, allow_nan=False)
+    json.dumps([e.to_dict() for e in d.events], allow_nan=False)
 
 
 @pytest.mark.parametrize(
@@ -811,7 +812,7 @@ def test_accepted_commands_recorded_in_order():
     s.command(0.0, "set_point", 0.5)
     s.command(0.0, "mode", "auto")
     d = s.decide(0.0, GOOD, None, 0.5, True, DT)
-    types = [(e["type"], e.get("kind") or e.get("to")) for e in d.events]
+    types = [(e.type, e.to_dict().get("kind") or e.to_dict().get("to")) for e in d.events]
     assert types[:3] == [("command", "set_point"), ("command", "mode"), ("mode", "hold")]
 
 
@@ -833,7 +834,7 @@ def test_shutdown_policy(on_exit, rate, mode):
     r = in_auto(u_c=40.0, on_exit=on_exit)
     d = r.s.shutdown(r.t)
     assert d.u == rate and d.mode == mode
-    assert any(e["type"] == "exit" and e["policy"] == on_exit for e in d.events)
+    assert any(e.type == "exit" and e.policy == on_exit for e in d.events)
 
 
 def test_state_round_trip_and_crash_recovery():
@@ -852,7 +853,7 @@ def test_state_round_trip_and_crash_recovery():
     r2.k = r.k
     ds = r2.ticks(3, u_c=50.0)
     assert [d.mode for d in ds] == ["hold", "hold", "auto"] and ds[2].reengage and ds[2].u == 30.0
-    assert any(e["type"] == "restore" for e in ds[0].events)
+    assert any(e.type == "restore" for e in ds[0].events)
 
 
 @pytest.mark.parametrize(
@@ -1005,7 +1006,7 @@ def test_invariants_over_random_sequences(cfg, steps, dt):
         if cfg.max_min_at_umax is not None:
             assert run_at_umax <= cfg.max_min_at_umax + 1e-9
         json.dumps([a.to_dict() for a in d.alarms], allow_nan=False)
-        json.dumps(d.events, allow_nan=False)
+        json.dumps([e.to_dict() for e in d.events], allow_nan=False)
 
         u_prev, prev_mode, commanded, handover = d.u, d.mode, False, False
         t += dt
@@ -1060,3 +1061,17 @@ def test_marker_range_tolerance_accepts_noise_near_the_bounds():
     assert v.check(1.0, MarkerSample(1.0, -0.01, seq=1)).valid
     strict = MarkerValidator(SafetyConfig(range_tol=0.0))
     assert strict.check(1.0, MarkerSample(1.0, -0.01, seq=1)).condition == MarkerCondition.OUT_OF_RANGE
+
+
+def test_supervisor_events_are_typed_and_record_as_before():
+    """The supervisor-to-loop contract: typed events, recorded as {"t", "type", ...} dicts."""
+    r = in_auto(u_c=40.0, grace_min=0.0)
+    d = r.tick(verdict=BAD)
+    modes = [e for e in d.events if isinstance(e, ModeChange)]
+    assert modes and modes[0].old == "auto" and modes[0].new == "hold"
+    assert modes[0].to_dict() == {"t": modes[0].t, "type": "mode", "from": "auto", "to": "hold",
+                                  "reason": modes[0].reason}
+    assert modes[0].message() == f"auto -> hold: {modes[0].reason}"
+    [raised] = [e for e in d.events if e.type == "alarm" and e.event == "raised" and e.alarm == "marker_invalid"]
+    assert raised.level() == "ALARM_MEDIUM" and raised.kind() == "alarm_marker_invalid"
+    assert raised.to_dict()["kind"] == "marker_invalid" and raised.to_dict()["message"] == raised.text

@@ -24,6 +24,7 @@ import numpy as np
 from claddaemon.devices import DeviceError, MarkerSource, Pump, PumpAlarm, PumpStatus, SimClock
 
 from ..control.base import Controller
+from ..safety.events import SupervisorEvent
 from ..session import SessionPlan
 from ..study.metrics import METRICS, session_metrics
 from .clock import Clock
@@ -138,20 +139,9 @@ class ControlLoop:
         if level.startswith("ALARM"):
             self.result.alarms.append({"t": t, "kind": kind, "message": message, "level": level})
 
-    def _supervisor_events(self, events: list[dict]) -> None:
+    def _supervisor_events(self, events: list[SupervisorEvent]) -> None:
         for e in events:
-            typ = e.get("type", "event")
-            t = float(e.get("t", self.clock.now()))
-            if typ == "alarm":
-                pr = str(e.get("priority", "medium")).upper()
-                level = f"ALARM_{pr}" if e.get("event") == "raised" else "INFO"
-                msg = f"{e.get('kind')} {e.get('event')}: {e.get('message', '')}".strip()
-                self.event(t, level, f"alarm_{e.get('kind')}", msg, e)
-            elif typ == "mode":
-                self.event(t, "INFO", "mode", f"{e.get('old', e.get('from'))} -> {e.get('new', e.get('to'))}: "
-                           f"{e.get('reason', '')}", e)
-            else:
-                self.event(t, "INFO", typ, str({k: v for k, v in e.items() if k not in ("t", "type")}), e)
+            self.event(e.t, e.level(), e.kind(), e.message(), e.to_dict())
 
     def _schedule(self, k: int, t: float) -> None:
         """The session plan as supervisor commands: induction, its end, set-point changes.

@@ -8,22 +8,27 @@ from .alarms import ALARM_SPECS, Alarm, AlarmKind, AlarmManager, Priority
 from .config import SafetyConfig
 from .limits import limit_rate, limit_rate_scalar
 from .marker import MarkerCondition, MarkerValidator, MarkerVerdict
-from .supervisor import AUTOMATIC, Decision, Mode, SafetySupervisor
+from .events import AlarmEvent, ModeChange, SupervisorEvent
+from .supervisor import AUTOMATIC, Decision, Mode, SafetySupervisor, TickContext
 
 __all__ = [
     "ALARM_SPECS",
     "AUTOMATIC",
     "Alarm",
     "AlarmKind",
+    "AlarmEvent",
     "AlarmManager",
     "Decision",
     "MarkerCondition",
     "MarkerValidator",
     "MarkerVerdict",
     "Mode",
+    "ModeChange",
     "Priority",
     "SafetyConfig",
     "SafetySupervisor",
+    "SupervisorEvent",
+    "TickContext",
     "limit_rate",
     "limit_rate_scalar",
 ]

@@ -3,9 +3,8 @@
 An alarm is *active* (shown) while its condition is present, and, if it is
 latched, afterwards until the operator acknowledges it.  Acknowledging an
 alarm whose condition is still present only silences it (acknowledged=True);
-it stays active until the condition goes.  Every transition returns event
-dicts for the session record:
-{"t", "type": "alarm", "event", "kind", "priority", "message"} with event in
+it stays active until the condition goes.  Every transition returns
+`AlarmEvent`s (claddaemon.safety.events) for the session record, with event in
 raised | reraised | condition_cleared | acknowledged | cleared.
 Times in min.
 """
@@ -15,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 from typing import Any
+
+from .events import AlarmEvent
 
 
 class Priority(enum.StrEnum):
@@ -82,7 +83,7 @@ class AlarmManager:
 
     def raise_(
         self, kind: str, t: float, message: str, priority: str | None = None, latched: bool | None = None
-    ) -> list[dict]:
+    ) -> list[AlarmEvent]:
         """The condition `kind` is present at t.  Kinds not in ALARM_SPECS need
         priority (and optionally latched, default True).  No event if already present."""
         spec = ALARM_SPECS.get(kind)
@@ -108,7 +109,7 @@ class AlarmManager:
         self._alarms[kind] = a
         return [self._event(t, "reraised", a)]
 
-    def clear(self, kind: str, t: float) -> list[dict]:
+    def clear(self, kind: str, t: float) -> list[AlarmEvent]:
         """The condition `kind` is gone at t; latched unacknowledged alarms stay."""
         a = self._alarms.get(kind)
         if a is None or not a.condition_active:
@@ -120,12 +121,12 @@ class AlarmManager:
         del self._alarms[kind]
         return [self._event(t, "cleared", a)]
 
-    def acknowledge(self, kind: str, t: float) -> list[dict]:
+    def acknowledge(self, kind: str, t: float) -> list[AlarmEvent]:
         """Acknowledge one kind, or every unacknowledged alarm with kind="all".
 
         Returns [] when there was nothing to acknowledge."""
         kinds = [k for k, a in self._alarms.items() if not a.acknowledged] if kind == "all" else [kind]
-        events: list[dict] = []
+        events: list[AlarmEvent] = []
         for k in kinds:
             a = self._alarms.get(k)
             if a is None or a.acknowledged:
@@ -168,12 +169,5 @@ class AlarmManager:
         return m
 
     @staticmethod
-    def _event(t: float, event: str, a: Alarm) -> dict:
-        return {
-            "t": float(t),
-            "type": "alarm",
-            "event": event,
-            "kind": a.kind,
-            "priority": a.priority,
-            "message": a.message,
-        }
+    def _event(t: float, event: str, a: Alarm) -> AlarmEvent:
+        return AlarmEvent(float(t), event, a.kind, a.priority, a.message)

@@ -36,6 +36,8 @@ from typing import Any, Callable
 
 from .alarms import Alarm, AlarmKind, AlarmManager
 from .config import SafetyConfig
+from .events import (CommandEvent, ExitEvent, FeedforwardError, LimitEvent, ModeChange, RestoreEvent,
+                     SupervisorEvent)
 from .limits import limit_rate_scalar
 from .marker import MarkerVerdict
 
@@ -70,8 +72,8 @@ class Decision:
     reengage: True on the tick closed loop resumes; the loop must re-initialise
         the controller bumplessly at rate u (u_c is ignored on that tick).
     alarms: active alarms after this tick, highest priority first.
-    events: event dicts for the session record (mode changes, alarm
-        transitions, commands since the last tick, limits engaged).
+    events: SupervisorEvents for the session record (mode changes, alarm
+        transitions, commands since the last tick, limits engaged), in order.
     """
 
     u: float
@@ -79,7 +81,34 @@ class Decision:
     use_controller: bool
     reengage: bool
     alarms: tuple[Alarm, ...]
-    events: list[dict]
+    events: list[SupervisorEvent]
+
+
+@dataclasses.dataclass(slots=True)
+class TickContext:
+    """One decide() call's inputs and what its steps have worked out so far.
+
+    Inputs: t, verdict, u_c, y_sp, pump_ok, dt (as decide()); u_prev is the
+    rate applied at the last tick, valid the verdict's validity.  Steps fill
+    in sp_ok/sp_msg (set-point check), cand (the mode's candidate rate, mg/min),
+    u (the limited rate), use_ctrl, reengage; ev collects the events.
+    """
+
+    t: float
+    verdict: MarkerVerdict
+    u_c: float | None
+    y_sp: float
+    pump_ok: bool
+    dt: float
+    ev: list[SupervisorEvent]
+    u_prev: float
+    valid: bool
+    sp_ok: bool = True
+    sp_msg: str = ""
+    cand: float = 0.0
+    u: float = 0.0
+    use_ctrl: bool = False
+    reengage: bool = False
 
 
 def _finite(x: Any) -> bool:
@@ -132,7 +161,7 @@ class SafetySupervisor:
         self._ring: collections.deque[tuple[float, float]] = collections.deque()  # (t, dose) of the last hour
         self._ring_sum = 0.0  # sum of the ring's doses (mg)
         self._n_appended = 0
-        self._pending: list[dict] = []
+        self._pending: list[SupervisorEvent] = []
 
     # ------------------------------------------------------------------ info
     @property
@@ -189,7 +218,7 @@ class SafetySupervisor:
         i = len(self._pending)
         accepted, reason = fn(t, value)
         self._pending.insert(
-            i, self._ev(t, "command", kind=kind, value=_jsonable(value), accepted=accepted, reason=reason)
+            i, CommandEvent(float(t), kind, _jsonable(value), accepted, reason)
         )
         return accepted, reason
 
@@ -276,127 +305,140 @@ class SafetySupervisor:
         False if the last pump interaction failed (no ack, read-back mismatch,
         alarm, disconnect).  Raises ValueError only for programming errors
         (non-finite t, t going back, dt not finite > 0).
+
+        The decision is the steps in STEPS, in order, each reading and
+        writing one TickContext (see the step methods' docstrings).
         """
         if not _finite(t) or (self._t_last is not None and t < self._t_last):
             raise ValueError(f"t must be finite and non-decreasing (min), got {t!r} after {self._t_last!r}")
         if not _finite(dt) or dt <= 0:
             raise ValueError(f"dt must be finite and > 0 min, got {dt!r}")
-        cfg = self.config
-        am = self.alarms
-        ev: list[dict] = self._pending
+        ev = self._pending
         self._pending = []
-        u_prev = self._u_prev
-        reengage = False
-        use_ctrl = False
+        c = TickContext(t, verdict, u_c, y_sp, pump_ok, dt, ev, self._u_prev, bool(verdict.valid))
+        for step in self.STEPS:
+            step(self, c)
+        return Decision(c.u, str(self._mode), c.use_ctrl, c.reengage, tuple(self.alarms.active()), ev)
 
-        # --- marker bookkeeping (all modes)
-        valid = bool(verdict.valid)
-        if valid:
-            if verdict.new:
+    def _step_marker(self, c: TickContext) -> None:
+        """Marker bookkeeping (all modes): count new valid samples, the marker-invalid alarm."""
+        am = self.alarms
+        if c.valid:
+            if c.verdict.new:
                 self._good += 1
-            ev += am.clear(AlarmKind.MARKER_INVALID, t)
+            c.ev += am.clear(AlarmKind.MARKER_INVALID, c.t)
         else:
             self._good = 0
             if self._mode == Mode.STOPPED:
-                ev += am.clear(AlarmKind.MARKER_INVALID, t)
+                c.ev += am.clear(AlarmKind.MARKER_INVALID, c.t)
             else:
-                ev += am.raise_(AlarmKind.MARKER_INVALID, t,
-                                f"marker invalid: {verdict.condition} {verdict.detail}".rstrip())
+                c.ev += am.raise_(AlarmKind.MARKER_INVALID, c.t,
+                                  f"marker invalid: {c.verdict.condition} {c.verdict.detail}".rstrip())
 
-        # --- pump (all modes): retry the same command; stop after M failures
-        if pump_ok:
+    def _step_pump(self, c: TickContext) -> None:
+        """Pump (all modes): the same command is retried; stop after pump_failures_to_stop faults."""
+        am, t = self.alarms, c.t
+        if c.pump_ok:
             self._pump_failures = 0
-            ev += am.clear(AlarmKind.PUMP_FAULT, t)
-        else:
-            self._pump_failures += 1
-            ev += am.raise_(AlarmKind.PUMP_FAULT, t,
-                            f"pump fault ({self._pump_failures} consecutive); retrying {u_prev:g} mg/min")
-            if self._pump_failures >= cfg.pump_failures_to_stop and self._mode != Mode.STOPPED:
-                self._set_mode(t, Mode.STOPPED, f"{self._pump_failures} consecutive pump faults", ev)
-                ev += am.raise_(AlarmKind.PUMP_STOPPED, t,
-                                f"{self._pump_failures} consecutive pump faults: infusion stopped")
+            c.ev += am.clear(AlarmKind.PUMP_FAULT, t)
+            return
+        self._pump_failures += 1
+        c.ev += am.raise_(AlarmKind.PUMP_FAULT, t,
+                          f"pump fault ({self._pump_failures} consecutive); retrying {c.u_prev:g} mg/min")
+        if self._pump_failures >= self.config.pump_failures_to_stop and self._mode != Mode.STOPPED:
+            self._set_mode(t, Mode.STOPPED, f"{self._pump_failures} consecutive pump faults", c.ev)
+            c.ev += am.raise_(AlarmKind.PUMP_STOPPED, t,
+                              f"{self._pump_failures} consecutive pump faults: infusion stopped")
 
-        # --- set point
-        sp_ok, sp_msg = self._check_setpoint(t, y_sp)
-        if sp_ok:
-            ev += am.clear(AlarmKind.SETPOINT_INVALID, t)
+    def _step_setpoint(self, c: TickContext) -> None:
+        """Set point: the loop's y_sp must be the supervised one; else the set-point alarm."""
+        c.sp_ok, c.sp_msg = self._check_setpoint(c.t, c.y_sp)
+        if c.sp_ok:
+            c.ev += self.alarms.clear(AlarmKind.SETPOINT_INVALID, c.t)
         elif self._mode != Mode.STOPPED:
-            ev += am.raise_(AlarmKind.SETPOINT_INVALID, t, sp_msg)
+            c.ev += self.alarms.raise_(AlarmKind.SETPOINT_INVALID, c.t, c.sp_msg)
 
-        # --- mode logic -> candidate rate
+    def _step_mode(self, c: TickContext) -> None:
+        """Mode logic -> candidate rate c.cand (auto/hold/fallback transitions, manual, induction; stopped 0)."""
+        cfg, t, ev, u_prev = self.config, c.t, c.ev, c.u_prev
         mode = self._mode
-        cand = 0.0
         if mode in AUTOMATIC:
-            if not sp_ok:
-                self._fault(t, AlarmKind.SETPOINT_INVALID, sp_msg, ev)
+            if not c.sp_ok:
+                self._fault(t, AlarmKind.SETPOINT_INVALID, c.sp_msg, ev)
             elif mode == Mode.AUTO:
-                if not valid:
+                if not c.valid:
                     self._hold_t0 = t
-                    self._set_mode(t, Mode.HOLD, f"marker invalid ({verdict.condition})", ev)
-                elif not verdict.new:
-                    cand = u_prev  # no new information: keep the rate
-                elif not _finite(u_c):
-                    self._fault(t, AlarmKind.CONTROLLER_FAULT, f"controller output {u_c!r} not a finite rate", ev)
+                    self._set_mode(t, Mode.HOLD, f"marker invalid ({c.verdict.condition})", ev)
+                elif not c.verdict.new:
+                    c.cand = u_prev  # no new information: keep the rate
+                elif not _finite(c.u_c):
+                    self._fault(t, AlarmKind.CONTROLLER_FAULT, f"controller output {c.u_c!r} not a finite rate", ev)
                 else:
-                    cand = limit_rate_scalar(u_c, self.u_max, u_prev, cfg.max_step)
-                    use_ctrl = True
-                    ev += am.clear(AlarmKind.CONTROLLER_FAULT, t)
+                    c.cand = limit_rate_scalar(c.u_c, self.u_max, u_prev, cfg.max_step)
+                    c.use_ctrl = True
+                    ev += self.alarms.clear(AlarmKind.CONTROLLER_FAULT, t)
             elif self._good >= cfg.good_samples_to_resume and not self._lockout:
                 self._set_mode(t, Mode.AUTO, f"{self._good} consecutive valid samples: closed loop resumes", ev)
-                reengage = True
-                cand = u_prev
+                c.reengage = True
+                c.cand = u_prev
             if self._mode == Mode.HOLD and t - (self._hold_t0 if self._hold_t0 is not None else t) >= cfg.grace_min - _EPS:
                 self._enter_fallback(t, f"marker not usable for {t - self._hold_t0:.3g} min", ev)
             if self._mode == Mode.HOLD:
-                cand = u_prev
+                c.cand = u_prev
             elif self._mode == Mode.FALLBACK:
-                cand = min(u_prev, self._fallback_target(t, y_sp if sp_ok else None, ev))
+                c.cand = min(u_prev, self._fallback_target(t, c.y_sp if c.sp_ok else None, ev))
         elif mode == Mode.MANUAL:
-            cand = self._manual_rate or 0.0
+            c.cand = self._manual_rate or 0.0
         elif mode == Mode.INDUCTION:
-            cand = self._induction_rate or 0.0
-        # stopped: 0
+            c.cand = self._induction_rate or 0.0
 
-        # --- time at u_max (closed loop only)
+    def _step_umax_time(self, c: TickContext) -> None:
+        """Time at u_max (closed loop only): past max_min_at_umax the rate is capped until acknowledged."""
+        cfg, am, t, ev = self.config, self.alarms, c.t, c.ev
         if self._umax_capped:
             a = am.get(AlarmKind.UMAX_TIME)
             if a is None or a.acknowledged:
                 self._umax_capped = False
                 self._at_umax_min = 0.0
                 ev += am.clear(AlarmKind.UMAX_TIME, t)
-                ev.append(self._ev(t, "limit", limit="umax_time", action="cap lifted (acknowledged)"))
-        at_umax = self._mode == Mode.AUTO and cand >= self.u_max * (1 - _EPS)
+                ev.append(LimitEvent(float(t), "umax_time", "cap lifted (acknowledged)"))
+        at_umax = self._mode == Mode.AUTO and c.cand >= self.u_max * (1 - _EPS)
         if at_umax and cfg.max_min_at_umax is not None and not self._umax_capped:
-            if self._at_umax_min + dt > cfg.max_min_at_umax + _EPS:
+            if self._at_umax_min + c.dt > cfg.max_min_at_umax + _EPS:
                 self._umax_capped = True
                 cap = cfg.umax_cap_frac * self.u_max
                 ev += am.raise_(AlarmKind.UMAX_TIME, t,
                                 f"{self._at_umax_min:.3g} min at u_max: rate capped at {cap:g} mg/min until acknowledged")
-                ev.append(self._ev(t, "limit", limit="umax_time", action=f"cap {cap:g} mg/min"))
+                ev.append(LimitEvent(float(t), "umax_time", f"cap {cap:g} mg/min"))
         if self._umax_capped and self._mode == Mode.AUTO:
-            cand = min(cand, cfg.umax_cap_frac * self.u_max)
+            c.cand = min(c.cand, cfg.umax_cap_frac * self.u_max)
 
-        # --- hard limits (all modes): u_max and dose room
+    def _step_hard_limits(self, c: TickContext) -> None:
+        """Hard limits (all modes): u_max and the dose room of the rolling hour and the session -> c.u."""
+        cfg, t, dt = self.config, c.t, c.dt
         while self._ring and self._ring[0][0] <= t - _HOUR:
             self._ring_sum -= self._ring.popleft()[1]
         room_h = math.inf
         if cfg.dose_per_hour is not None:
             room_h = max(0.0, cfg.dose_per_hour - self._ring_sum)
         room_s = math.inf if cfg.dose_per_session is None else max(0.0, cfg.dose_per_session - self._dose_total)
-        u = limit_rate_scalar(cand, self.u_max, dose_room=min(room_h, room_s), dt=dt)
-        ev += self._dose_alarm(t, AlarmKind.DOSE_HOUR, cand, room_h, dt, "rolling-hour dose limit")
-        ev += self._dose_alarm(t, AlarmKind.DOSE_SESSION, cand, room_s, dt, "session dose limit")
+        c.u = limit_rate_scalar(c.cand, self.u_max, dose_room=min(room_h, room_s), dt=dt)
+        c.ev += self._dose_alarm(t, AlarmKind.DOSE_HOUR, c.cand, room_h, dt, "rolling-hour dose limit")
+        c.ev += self._dose_alarm(t, AlarmKind.DOSE_SESSION, c.cand, room_s, dt, "session dose limit")
 
-        # --- pump fault: never raise the command while the pump state is unknown
-        if not pump_ok:
-            u = min(u, u_prev)
+    def _step_pump_guard(self, c: TickContext) -> None:
+        """Never raise the command while the pump state is unknown; 0 when stopped."""
+        if not c.pump_ok:
+            c.u = min(c.u, c.u_prev)
         if self._mode == Mode.STOPPED:
-            u = 0.0
+            c.u = 0.0
 
-        # --- bookkeeping
+    def _step_account(self, c: TickContext) -> None:
+        """Bookkeeping: time at u_max, dose ring and total, the applied rate and time."""
+        u, dt = c.u, c.dt
         self._at_umax_min = self._at_umax_min + dt if (self._mode == Mode.AUTO and u >= self.u_max * (1 - _EPS)) else 0.0
         dose = u * dt
-        self._ring.append((float(t), dose))
+        self._ring.append((float(c.t), dose))
         self._n_appended += 1
         if self._n_appended % 512 == 0:  # remove rounding drift of the running sum
             self._ring_sum = math.fsum(d for _, d in self._ring)
@@ -404,8 +446,13 @@ class SafetySupervisor:
             self._ring_sum += dose
         self._dose_total += dose
         self._u_prev = u
-        self._t_last = float(t)
-        return Decision(u, str(self._mode), use_ctrl, reengage, tuple(am.active()), ev)
+        self._t_last = float(c.t)
+
+    #: decide()'s steps, in order; a new check is a method added here at its place
+    STEPS: tuple[Callable[[SafetySupervisor, TickContext], None], ...] = (
+        _step_marker, _step_pump, _step_setpoint, _step_mode, _step_umax_time, _step_hard_limits,
+        _step_pump_guard, _step_account,
+    )
 
     def shutdown(self, t: float) -> Decision:
         """Exit: with on_exit "stop" the rate is 0 and the mode "stopped"; with
@@ -416,7 +463,7 @@ class SafetySupervisor:
         if self.config.on_exit == "stop":
             self._set_mode(t, Mode.STOPPED, "exit", ev)
             self._u_prev = 0.0
-        ev.append(self._ev(t, "exit", policy=self.config.on_exit, rate=self._u_prev))
+        ev.append(ExitEvent(float(t), self.config.on_exit, self._u_prev))
         return Decision(self._u_prev, str(self._mode), False, False, tuple(self.alarms.active()), ev)
 
     # ---------------------------------------------------------------- state
@@ -478,7 +525,7 @@ class SafetySupervisor:
             raise ValueError(f"corrupt safety state: {e!r}") from e
         s._mode = mode
         t = s._t_last if s._t_last is not None else 0.0
-        s._pending.append(s._ev(t, "restore", mode=str(mode), rate=s._u_prev))
+        s._pending.append(RestoreEvent(float(t), str(mode), s._u_prev))
         if mode == Mode.AUTO:
             s._hold_t0 = t
             s._set_mode(t, Mode.HOLD, "restored after restart: controller must be re-initialised")
@@ -498,7 +545,7 @@ class SafetySupervisor:
             return False, f"set point {y_sp:g} differs from the supervised {sup:g} (change it with command('set_point'))"
         return True, ""
 
-    def _fallback_target(self, t: float, y_sp: float | None, ev: list[dict]) -> float:
+    def _fallback_target(self, t: float, y_sp: float | None, ev: list[SupervisorEvent]) -> float:
         cfg = self.config
         if cfg.fallback_policy == "stop":
             return 0.0
@@ -509,10 +556,10 @@ class SafetySupervisor:
         try:
             ff = float(self._ff(sp))
         except Exception as e:  # noqa: BLE001 - the feedforward is caller code
-            ev.append(self._ev(t, "feedforward_error", error=repr(e)))
+            ev.append(FeedforwardError(float(t), repr(e)))
             return cap
         if not math.isfinite(ff):
-            ev.append(self._ev(t, "feedforward_error", error=f"non-finite {ff!r}"))
+            ev.append(FeedforwardError(float(t), f"non-finite {ff!r}"))
             return cap
         return min(max(ff, 0.0), cap)
 
@@ -521,28 +568,28 @@ class SafetySupervisor:
         self._lockout = False
         self._set_mode(t, Mode.HOLD, reason)
 
-    def _enter_fallback(self, t: float, reason: str, ev: list[dict]) -> None:
+    def _enter_fallback(self, t: float, reason: str, ev: list[SupervisorEvent]) -> None:
         self._set_mode(t, Mode.FALLBACK, reason, ev)
         ev += self.alarms.raise_(AlarmKind.FALLBACK, t, f"open-loop fallback: {reason}")
 
-    def _fault(self, t: float, kind: AlarmKind, msg: str, ev: list[dict]) -> None:
+    def _fault(self, t: float, kind: AlarmKind, msg: str, ev: list[SupervisorEvent]) -> None:
         ev += self.alarms.raise_(kind, t, msg)
         self._lockout = True
         if self._mode != Mode.FALLBACK:
             self._enter_fallback(t, msg, ev)
 
-    def _dose_alarm(self, t: float, kind: AlarmKind, cand: float, room: float, dt: float, what: str) -> list[dict]:
+    def _dose_alarm(self, t: float, kind: AlarmKind, cand: float, room: float, dt: float, what: str) -> list[SupervisorEvent]:
         if cand * dt > room + _EPS:
             return self.alarms.raise_(kind, t, f"{what}: rate limited to {room / dt:.4g} mg/min")
         return self.alarms.clear(kind, t)
 
-    def _set_mode(self, t: float, new: Mode, reason: str, ev: list[dict] | None = None) -> None:
+    def _set_mode(self, t: float, new: Mode, reason: str, ev: list[SupervisorEvent] | None = None) -> None:
         old = self._mode
         if old == new:
             return
         self._mode = new
         target = self._pending if ev is None else ev
-        target.append(self._ev(t, "mode", **{"from": str(old), "to": str(new), "reason": reason}))
+        target.append(ModeChange(float(t), str(old), str(new), reason))
         if old == Mode.FALLBACK:
             target += self.alarms.clear(AlarmKind.FALLBACK, t)
         if old == Mode.STOPPED:
@@ -552,6 +599,3 @@ class SafetySupervisor:
         n = self.config.good_samples_to_resume
         return f"automatic: closed loop resumes after {n} consecutive valid samples"
 
-    @staticmethod
-    def _ev(t: float, type_: str, **kw: Any) -> dict:
-        return {"t": float(t), "type": type_, **kw}
