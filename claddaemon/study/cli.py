@@ -36,7 +36,7 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--cohort", metavar="CSV", help="cohort file (default: packaged cohort44.csv)")
         q.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
         q.add_argument("--scenario", metavar="TOML", help="scenario file (default: the paper's)")
-        q.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+        q.add_argument("--no-figures", action="store_true", help="skip the figures (PNG + SVG)")
         q.add_argument("--q-reading", choices=["scalar", "component"], default="scalar", help="diag(Q) reading (FACTS 3)")
         q.add_argument("--kf-input", choices=["applied", "applied-integral", "lqg"], default="applied-integral",
                        help="estimator input for LQG/ILQG (docs/reproduction.md)")

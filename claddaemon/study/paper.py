@@ -39,6 +39,11 @@ PAPER_TABLE1 = {
 }
 
 
+def paper_medians() -> dict:
+    """{(controller, rho, KI, Tu_s, V): (inacc median, bias median)} from PAPER_TABLE1."""
+    return {k: (float(v[0].split("(")[0]), float(v[1].split("(")[0])) for k, v in PAPER_TABLE1.items()}
+
+
 def _key(row) -> tuple:
     return (row["controller"], row["rho"] or None, row["KI"] or None, float(row["Tu_s"]), float(row["V"]))
 
@@ -116,7 +121,8 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
             designs[f"Tu={g.timing.Tu_s:g}s V={V:g}"] = design_report(basis, g.timing.Tu, V, g.timing.Ty)
     paths["design.json"].write_text(json.dumps(designs, indent=2))
     if figures:
-        from .plots import trajectory_figures
+        from .plots import metrics_figure, trajectory_figures
 
         paths.update(trajectory_figures(res, out))
+        paths.update(metrics_figure(res, out, paper_medians()))
     return paths

@@ -1,12 +1,37 @@
-"""Trajectory panels like the paper's Figs. 2-4 (all patients, nominal highlighted)."""
+"""Figures of a study: trajectory panels like the paper's Figs. 2-4 and a summary-metrics figure.
+
+Trajectory figures (one per controller kind) draw, per design and (T_u, V)
+condition, the marker y and the applied infusion rate u against time: the
+cohort's 5-95 % and 25-75 % percentile bands and median, a bounded sample of
+patients, the nominal patient, the set point and its +/-10 % band (the band of
+the `time_in_band` metric).  Lines are 1-min block means of the per-tick traces (noise
+shows as its local mean; noted on every panel).
+
+`TraceSummary` is what the figures need from a cohort's traces; it is built
+from full traces here (`summarise_traces`), and a study engine that keeps only
+bands and a sample can build it directly.  Each figure is written as a 200-dpi
+PNG and an SVG.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from ..model import NOMINAL
+
+PERCENTILES = (5, 25, 50, 75, 95)
+BAND_PCT = 10.0  # set-point band half-width, % of y_sp (metrics.time_in_band)
+DPI = 200
+MEAN_S = 60.0  # plotted lines are 1-min block means (noise is shown as its local mean)
+SAMPLE = 8  # cohort patients drawn individually
+FORMATS = ("png", "svg")
+Y_LABEL = "marker y (drug effect, 0-1)"
+U_LABEL = "infusion rate u (mg/min)"
+T_LABEL = "time (min)"
+COL_NOMINAL, COL_SP, COL_BAND, COL_SAMPLE = "tab:blue", "tab:red", "tab:orange", "0.45"
 
 
 def _decimate(a, step: int):
@@ -16,51 +41,249 @@ def _decimate(a, step: int):
     return a[:n].reshape(n // step, step, *a.shape[1:]).mean(axis=1)
 
 
-def trajectory_figures(res, out: Path, max_points: int = 1500) -> dict[str, Path]:
+@dataclasses.dataclass
+class TraceSummary:
+    """One (design, T_u, V) cell for plotting; arrays over (decimated) time t (min).
+
+    y_pct / u_pct: {percentile: (m,)} over the cohort (nominal excluded);
+    y_sample / u_sample: (m, k) a bounded sample of cohort patients;
+    y_nom / u_nom: (m,) the nominal patient, or None; y_sp: (m,) set point;
+    step: ticks per plotted point (1 = no averaging); Tu_s: tick period (s).
+    """
+
+    t: np.ndarray
+    y_sp: np.ndarray
+    y_pct: dict
+    u_pct: dict
+    y_sample: np.ndarray
+    u_sample: np.ndarray
+    y_nom: np.ndarray | None
+    u_nom: np.ndarray | None
+    step: int
+    Tu_s: float
+    n_cohort: int
+
+    @property
+    def averaging_note(self) -> str:
+        if self.step <= 1:
+            return ""
+        s = self.step * self.Tu_s
+        return f"lines: {s / 60:g}-min means" if s % 60 == 0 else f"lines: {s:g}-s means"
+
+
+def averaging_step(n_ticks: int, Tu_s: float, mean_s: float = MEAN_S, max_points: int = 1500) -> int:
+    """Ticks per plotted point: `mean_s` seconds of ticks, more if that leaves over max_points points."""
+    return max(1, round(mean_s / Tu_s), -(-n_ticks // max_points))
+
+
+def summarise_traces(t, y_sp, Y, U, is_nominal, Tu_s: float, step: int | None = None,
+                     sample: int = SAMPLE) -> TraceSummary:
+    """TraceSummary from full traces Y, U (ticks, lanes) with a bool mask of the nominal lane."""
+    is_nominal = np.asarray(is_nominal, dtype=bool)
+    step = averaging_step(len(t), Tu_s) if step is None else step
+    Yd, Ud = _decimate(Y, step), _decimate(U, step)
+    coh = np.flatnonzero(~is_nominal)
+    nom = np.flatnonzero(is_nominal)
+    pick = coh[np.linspace(0, len(coh) - 1, min(sample, len(coh))).round().astype(int)] if len(coh) else coh
+
+    def pct(A):
+        if not len(coh):
+            return {}
+        return dict(zip(PERCENTILES, np.percentile(A[:, coh], PERCENTILES, axis=1)))
+
+    return TraceSummary(t=_decimate(t, step), y_sp=_decimate(y_sp, step), y_pct=pct(Yd), u_pct=pct(Ud),
+                        y_sample=Yd[:, pick], u_sample=Ud[:, pick],
+                        y_nom=Yd[:, nom[0]] if len(nom) else None, u_nom=Ud[:, nom[0]] if len(nom) else None,
+                        step=step, Tu_s=Tu_s, n_cohort=len(coh))
+
+
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    plt.rcParams.update({"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 9,
+                         "xtick.labelsize": 8, "ytick.labelsize": 8, "svg.fonttype": "none"})
+    return plt
+
+
+def _save(fig, out: Path, stem: str) -> dict[str, Path]:
+    paths = {}
+    for ext in FORMATS:
+        p = out / f"{stem}.{ext}"
+        fig.savefig(p, dpi=DPI, bbox_inches="tight")
+        paths[p.name] = p
+    return paths
+
+
+def _draw(ax, t, pct, sample, nom, note: str, title: str = ""):
+    if pct:
+        ax.fill_between(t, pct[5], pct[95], color="0.82", lw=0, zorder=1)
+        ax.fill_between(t, pct[25], pct[75], color="0.62", lw=0, zorder=2)
+        ax.plot(t, pct[50], color="k", lw=0.9, zorder=4)
+    if sample.size:
+        ax.plot(t, sample, color=COL_SAMPLE, lw=0.4, alpha=0.6, zorder=3)
+    if nom is not None:
+        ax.plot(t, nom, color=COL_NOMINAL, lw=0.7, alpha=0.85, zorder=5)
+    if title:  # the note goes on a line of its own under the title
+        ax.set_title(title + ("\n " if note else ""), loc="left")
+    if note:
+        ax.set_title(note, loc="right", fontsize=7, color="0.3")
+    ax.grid(True, lw=0.3, color="0.85")
+    ax.margins(x=0)
+
+
+def _legend_handles(n_cohort: int, n_sample: int):
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    return [Line2D([], [], color=COL_NOMINAL, lw=1.4, label="nominal patient"),
+            Line2D([], [], color="k", lw=1.0, label=f"cohort median (n = {n_cohort})"),
+            Patch(color="0.62", label="cohort 25-75 %"), Patch(color="0.82", label="cohort 5-95 %"),
+            Line2D([], [], color=COL_SAMPLE, lw=0.6, label=f"{n_sample} cohort patients"),
+            Line2D([], [], color=COL_SP, lw=1.2, ls="--", label="set point"),
+            Line2D([], [], color=COL_BAND, lw=0.9, ls=":", label=f"set point +/-{BAND_PCT:g} %")]
+
+
+def design_label(d) -> str:
+    """'PID', 'LQG \u03c1=1e13', 'ILQG \u03c1=1e13, K_I=10'."""
+    if d.kind == "pid":
+        return "PID"
+    s = f"{d.kind.upper()} \u03c1={d.rho:.0e}".replace("e+", "e")
+    return s + (f", K_I={d.KI:g}" if d.kind == "ilqg" else "")
+
+
+def cond_label(Tu, V) -> str:
+    return f"T_u = {Tu:g} s, V = {V:.0e}"
+
+
+def cell_summaries(res) -> dict:
+    """{(design, T_u s, V): TraceSummary} for every cell of a study with traces."""
+    cells = {}
+    for g in res.groups:
+        if g.y is None:
+            continue
+        for d in dict.fromkeys(ln.design for ln in g.lanes):
+            for V in sorted({ln.V for ln in g.lanes}):
+                idx = [i for i, ln in enumerate(g.lanes) if ln.design == d and ln.V == V]
+                if idx:
+                    nom = [g.lanes[i].patient.id == NOMINAL.id for i in idx]
+                    cells[(d, g.timing.Tu_s, V)] = summarise_traces(g.plan.t, g.plan.y_sp, g.y[:, idx], g.u[:, idx],
+                                                                    nom, g.timing.Tu_s)
+    return cells
+
+
+def trajectory_figures(res, out: Path, cells: dict | None = None) -> dict[str, Path]:
+    """fig_<kind>.png/.svg: rows = (y, u) per design of that kind, columns = (T_u, V) conditions."""
+    plt = _pyplot()
+    cells = cell_summaries(res) if cells is None else cells
+    conds = list(dict.fromkeys((Tu, V) for _, Tu, V in cells))
     paths = {}
     for kind in ("pid", "lqg", "ilqg"):
-        designs = []
-        for g in res.groups:
-            for ln in g.lanes:
-                if ln.design.kind == kind and ln.design not in designs:
-                    designs.append(ln.design)
+        designs = list(dict.fromkeys(d for d, _, _ in cells if d.kind == kind))
         if not designs:
             continue
-        conds = [(g, V) for g in res.groups for V in sorted({ln.V for ln in g.lanes})]
-        fig, axes = plt.subplots(2 * len(designs), len(conds), figsize=(3.2 * len(conds), 2.6 * 2 * len(designs)),
-                                 sharex=True, squeeze=False)
+        nrow, ncol = 2 * len(designs), len(conds)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol, 2.3 * nrow + 0.9), sharex=True, squeeze=False)
+        some = None
         for di, d in enumerate(designs):
-            for ci, (g, V) in enumerate(conds):
-                idx = [i for i, ln in enumerate(g.lanes) if ln.design == d and ln.V == V]
-                if g.y is None or not idx:
-                    continue
-                step = max(1, g.plan.n_ticks // max_points)
-                t = _decimate(g.plan.t, step)
+            for ci, (Tu, V) in enumerate(conds):
                 ay, au = axes[2 * di, ci], axes[2 * di + 1, ci]
-                for i in idx:
-                    nom = g.lanes[i].patient.id == NOMINAL.id
-                    kw = dict(color="tab:blue", lw=0.9, zorder=3) if nom else dict(color="0.6", lw=0.4, alpha=0.6)
-                    ay.plot(t, _decimate(g.y[:, i], step), **kw)
-                    au.plot(t, _decimate(g.u[:, i], step), **kw)
-                ay.plot(t, _decimate(g.plan.y_sp, step), color="tab:red", lw=1.0, ls="--", zorder=4)
-                if di == 0 and ci == 0 and step > 1:
-                    au.text(0.99, 0.97, f"{step * g.timing.Tu_s:g}-s means", transform=au.transAxes,
-                            ha="right", va="top", fontsize=7)
+                c = cells.get((d, Tu, V))
+                if c is None:
+                    ay.set_visible(False)
+                    au.set_visible(False)
+                    continue
+                some = c
+                ay.plot(c.t, c.y_sp, color=COL_SP, lw=1.1, ls="--", zorder=6)
+                for f in (1 - BAND_PCT / 100, 1 + BAND_PCT / 100):
+                    ay.plot(c.t, f * c.y_sp, color=COL_BAND, lw=0.8, ls=":", zorder=6)
+                _draw(ay, c.t, c.y_pct, c.y_sample, c.y_nom, c.averaging_note, f"{design_label(d)} | {cond_label(Tu, V)}")
+                _draw(au, c.t, c.u_pct, c.u_sample, c.u_nom, c.averaging_note)
                 ay.set_ylim(0.3, 1.05)
-                ay.set_title(f"{d.label}\nT_u={g.timing.Tu_s:g} s, V={V:g}", fontsize=8)
+                au.set_ylim(bottom=0)
                 if ci == 0:
-                    ay.set_ylabel("y")
-                    au.set_ylabel("u (mg/min)")
-                if di == len(designs) - 1:
-                    au.set_xlabel("t (min)")
-        fig.tight_layout()
-        p = out / f"fig_{kind}.png"
-        fig.savefig(p, dpi=90)
+                    ay.set_ylabel(Y_LABEL)
+                    au.set_ylabel(U_LABEL)
+        for ax in axes[-1]:
+            ax.set_xlabel(T_LABEL)
+        if some is not None:
+            fig.legend(handles=_legend_handles(some.n_cohort, some.y_sample.shape[1]), loc="lower center",
+                       ncol=7, frameon=False, bbox_to_anchor=(0.5, 0.0))
+        fig.suptitle(f"{kind.upper()}: marker y and infusion rate u over the session, "
+                     f"nominal patient and cohort", fontsize=12)
+        fig.tight_layout(rect=(0, 0.45 / (2.3 * nrow + 0.9), 1, 1))
+        paths.update(_save(fig, out, f"fig_{kind}"))
         plt.close(fig)
-        paths[p.name] = p
+    return paths
+
+
+def _percent_ticks(ax, smallest: float):
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
+
+    ticks = [s * v for s in (-1, 1) for v in (0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50) if v >= smallest] + [0.0]
+    ax.yaxis.set_major_locator(FixedLocator(sorted(ticks)))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+
+
+def metrics_figure(res, out: Path, paper: dict | None = None) -> dict[str, Path]:
+    """fig_metrics.png/.svg: inaccuracy and bias distributions over the cohort per design, per (T_u, V).
+
+    Boxes: median, quartiles; whiskers 5-95 %; dots beyond.  paper: {(kind, rho, KI, Tu_s, V): (inacc med,
+    bias med)} draws the paper's Table 1 medians as diamonds where the configuration is one it reported.
+    """
+    plt = _pyplot()
+    from matplotlib.lines import Line2D
+
+    by_cell: dict = {}
+    for g in res.groups:
+        for i, ln in enumerate(g.lanes):
+            if ln.patient.id == NOMINAL.id:
+                continue
+            by_cell.setdefault((g.timing.Tu_s, ln.V), {}).setdefault(ln.design, []).append(i)
+    conds = list(by_cell)
+    groups = {(g.timing.Tu_s, V): g for g in res.groups for V in {ln.V for ln in g.lanes}}
+    designs = list(dict.fromkeys(d for c in by_cell.values() for d in c))
+    fig, axes = plt.subplots(2, len(conds), figsize=(max(2.6, 0.62 * len(designs) + 0.5) * len(conds) + 0.6, 7.0),
+                             squeeze=False, sharey="row")
+    metrics = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
+    shown_paper = False
+    for ci, cond in enumerate(conds):
+        g = groups[cond]
+        for ri, (m, label) in enumerate(metrics):
+            ax = axes[ri, ci]
+            ds = [d for d in designs if d in by_cell[cond]]
+            data = [np.asarray(g.metrics[m])[by_cell[cond][d]] for d in ds]
+            ax.boxplot(data, whis=(5, 95), widths=0.6, patch_artist=True,
+                       boxprops=dict(facecolor="0.85", edgecolor="k", lw=0.8),
+                       medianprops=dict(color="k", lw=1.4), flierprops=dict(marker=".", ms=3, mec="0.4"))
+            if m == "bias":
+                ax.axhline(0.0, color=COL_SP, lw=0.8, ls="--", zorder=0)
+            # logarithmic (bias: linear within +/-1 %): a poorly tracking design does not squash the rest
+            if m == "inacc":
+                ax.set_yscale("log")
+            else:
+                ax.set_yscale("symlog", linthresh=1.0, linscale=0.6)
+            _percent_ticks(ax, 0.1 if m == "inacc" else 1.0)
+            for j, d in enumerate(ds):
+                ref = (paper or {}).get((d.kind, d.rho, d.KI if d.kind == "ilqg" else None, cond[0], cond[1]))
+                if ref is not None:
+                    ax.plot(j + 1, ref[ri], marker="D", color=COL_NOMINAL, ms=5, zorder=5)
+                    shown_paper = True
+            ax.set_xticks(range(1, len(ds) + 1), [design_label(d).replace(" ", "\n") for d in ds], fontsize=7)
+            ax.grid(True, axis="y", lw=0.3, color="0.85")
+            if ri == 0:
+                ax.set_title(cond_label(*cond))
+            if ci == 0:
+                ax.set_ylabel(label)
+    handles = [Line2D([], [], color="k", lw=1.4, label="median over the cohort (box: 25-75 %, whiskers: 5-95 %)")]
+    if shown_paper:
+        handles.append(Line2D([], [], color=COL_NOMINAL, marker="D", ls="", label="paper's Table 1 median"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False)
+    fig.suptitle("Session metrics per design across the cohort (nominal excluded)", fontsize=12)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    paths = _save(fig, out, "fig_metrics")
+    plt.close(fig)
     return paths

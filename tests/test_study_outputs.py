@@ -1,0 +1,66 @@
+"""What a study writes: figures a reader can read without guessing, table1.md that renders."""
+
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from claddaemon.cohort import load_cohort
+from claddaemon.control.design import ControllerDesign
+from claddaemon.model import NOMINAL
+from claddaemon.scenario import PAPER
+from claddaemon.study import plots
+from claddaemon.study.runner import run_study
+
+
+@pytest.fixture(scope="module")
+def small_study():
+    sc = PAPER.replace(duration_min=40.0)
+    designs = [ControllerDesign("pid"), ControllerDesign("ilqg", 1e6, 1.0)]
+    return run_study([NOMINAL] + load_cohort()[:5], designs, [5.0], [1e-6, 1e-4], sc)
+
+
+def test_summarise_traces_bands_exclude_the_nominal_and_sample_is_bounded():
+    t = np.arange(120) * 5 / 60
+    Y = np.tile(np.arange(6.0), (120, 1))  # lane i constant at i; lane 0 is the nominal
+    Y[:, 0] = 100.0
+    nom = np.array([True] + [False] * 5)
+    s = plots.summarise_traces(t, np.full(120, 0.5), Y, 2 * Y, nom, 5.0, sample=3)
+    assert s.step == 12 and len(s.t) == 10 and s.averaging_note == "lines: 1-min means"
+    assert s.y_pct[50] == pytest.approx(np.full(10, 3.0)) and s.y_pct[5][0] == pytest.approx(1.2)
+    assert s.u_pct[95][0] == pytest.approx(2 * 4.8)
+    assert s.y_nom == pytest.approx(np.full(10, 100.0)) and s.y_sample.shape == (10, 3) and s.n_cohort == 5
+    assert (s.y_sample < 100).all()
+
+
+def test_trajectory_figures_have_legend_units_set_point_band_and_note_on_every_panel(small_study, tmp_path):
+    from PIL import Image
+
+    paths = plots.trajectory_figures(small_study, tmp_path)
+    assert set(paths) == {"fig_pid.png", "fig_pid.svg", "fig_ilqg.png", "fig_ilqg.svg"}
+    with Image.open(tmp_path / "fig_pid.png") as im:
+        assert im.info["dpi"] == pytest.approx((200, 200), abs=0.5)
+    svg = (tmp_path / "fig_ilqg.svg").read_text()
+    for text in ("nominal patient", "cohort median (n = 5)", "cohort 25-75 %", "cohort 5-95 %", "set point",
+                 "set point +/-10 %", "marker y (drug effect, 0-1)", "infusion rate u (mg/min)", "time (min)",
+                 "ILQG \u03c1=1e06, K_I=1 | T_u = 5 s, V = 1e-04"):
+        assert text in svg, text
+    # 2 conditions x (y, u) panels, each noting the averaging of 5-s ticks into 1-min means
+    assert svg.count("lines: 1-min means") == 4
+
+
+def test_metrics_figure_shows_inaccuracy_and_bias_per_design_with_the_papers_medians(small_study, tmp_path):
+    from claddaemon.study.paper import paper_medians
+
+    paths = plots.metrics_figure(small_study, tmp_path, paper_medians())
+    assert set(paths) == {"fig_metrics.png", "fig_metrics.svg"}
+    svg = (tmp_path / "fig_metrics.svg").read_text()
+    for text in ("inaccuracy: median |PE|", "bias: median PE", "PID", "T_u = 5 s, V = 1e-06", "paper's Table 1 median"):
+        assert text in svg, text
+    # a configuration the paper never reported gets no paper marker
+    alone = run_study([NOMINAL] + load_cohort()[:2], [ControllerDesign("ilqg", 1e6, 3.0)], [5.0], [1e-6],
+                      PAPER.replace(duration_min=20.0))
+    plots.metrics_figure(alone, tmp_path, paper_medians())
+    assert "paper's Table 1 median" not in (tmp_path / "fig_metrics.svg").read_text()
