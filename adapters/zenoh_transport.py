@@ -66,12 +66,18 @@ log = logging.getLogger("claddaemon.adapters.zenoh")
 # --------------------------------------------------------------------------
 
 DEFAULT_PORT = 7447
-"""TCP port the device server listens on by default (on 127.0.0.1)."""
+"""TCP port of the old default endpoint (tcp/127.0.0.1:7447); still accepted, no longer the default."""
 
 DEFAULT_SERVER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-"""Where `claddaemon-sim` listens and `claddaemon` connects with no flags."""
+"""A loopback TCP endpoint for explicit use; the default is `local_endpoint(bed)` (a private unix socket)."""
 
-_WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::", "[::0]")
+
+def local_endpoint(bed: str, runtime_dir: str = "") -> str:
+    """The default endpoint of bed `bed`'s devices: a unix socket in this user's private runtime
+    directory (0700), unixsock-stream/<dir>/bed-<bed>.sock (claddaemon.security)."""
+    from claddaemon.security import device_endpoint
+
+    return device_endpoint(BedKeys(bed).bed, runtime_dir)
 
 
 def config_dict(
@@ -82,20 +88,25 @@ def config_dict(
     lease_ms: int | None = None,
     retry_ms: tuple[int, int] = (100, 1000),
     shared_memory: bool = False,
+    identity=None,
+    bed: str | None = None,
 ) -> dict[str, Any]:
-    """The explicit zenoh configuration as a plain dict (see `zenoh_config`)."""
+    """The explicit zenoh configuration as a plain dict (see `zenoh_config`).
+
+    Endpoints are checked by claddaemon.security.check_endpoints (ValueError):
+    without `identity` unix sockets in a private directory and loopback tcp;
+    with an `identity` (claddaemon.security.Identity: mTLS certificates) tls/
+    only, and the access control of `bed` is added (deny by default)."""
+    from claddaemon.security import check_endpoints, secure_config_dict
+
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode {mode!r}: must be 'peer', 'client' or 'router'")
     listen, connect = [str(e) for e in listen], [str(e) for e in connect]
-    for ep in listen:
-        if "/" not in ep:
-            raise ValueError(f"zenoh listen endpoint {ep!r}: expected <proto>/<host>:<port>, e.g. tcp/127.0.0.1:7447")
-        host = ep.split("/", 1)[1].rsplit(":", 1)[0]
-        if host in _WILDCARD_HOSTS:
-            log.warning("zenoh listen endpoint %s accepts connections on ALL interfaces", ep)
-    for ep in connect:
-        if "/" not in ep:
-            raise ValueError(f"zenoh connect endpoint {ep!r}: expected <proto>/<host>:<port>, e.g. tcp/127.0.0.1:7447")
+    secure = identity is not None
+    if secure and bed is None:
+        raise ValueError("a secure zenoh config needs the bed (its access control is per bed)")
+    check_endpoints(listen, secure=secure, what="zenoh listen endpoint", listen=True)
+    check_endpoints(connect, secure=secure, what="zenoh connect endpoint", listen=False)
     init, cap = retry_ms
     d: dict[str, Any] = {
         "mode": mode,
@@ -119,6 +130,8 @@ def config_dict(
     }
     if lease_ms is not None:
         d["transport"]["link"] = {"tx": {"lease": int(lease_ms)}}
+    if secure:
+        d = secure_config_dict(d, identity, bed)
     return d
 
 
@@ -130,30 +143,34 @@ def zenoh_config(
     lease_ms: int | None = None,
     retry_ms: tuple[int, int] = (100, 1000),
     shared_memory: bool = False,
+    identity=None,
+    bed: str | None = None,
 ) -> zenoh.Config:
     """An explicit zenoh.Config: peer mode, no multicast scouting, no gossip.
 
-    listen / connect: endpoints such as "tcp/127.0.0.1:7447"; nothing is
-    listened on unless asked (zenoh's own default would be tcp/[::]:0, all
-    interfaces).  Connect endpoints are retried in the background every
-    retry_ms = (initial, max) ms until they answer, and again after a loss.
-    lease_ms: link lease (zenoh default 10000 ms) = how long a hung peer takes
-    to be declared gone.  shared_memory off by default (no surprises between
-    processes of different users).
+    listen / connect: endpoints such as "unixsock-stream/<private dir>/bed-B.sock"
+    or (with mTLS) "tls/127.0.0.1:7447"; nothing is listened on unless asked
+    (zenoh's own default would be tcp/[::]:0, all interfaces).  Connect
+    endpoints are retried in the background every retry_ms = (initial, max)
+    ms until they answer, and again after a loss.  lease_ms: link lease (zenoh
+    default 10000 ms) = how long a hung peer takes to be declared gone.
+    shared_memory off by default (no surprises between processes of different
+    users).  identity / bed: mTLS + access control (see `config_dict`).
     """
     return zenoh.Config.from_json5(json.dumps(config_dict(
-        mode, listen, connect, lease_ms=lease_ms, retry_ms=retry_ms, shared_memory=shared_memory)))
+        mode, listen, connect, lease_ms=lease_ms, retry_ms=retry_ms, shared_memory=shared_memory,
+        identity=identity, bed=bed)))
 
 
 def server_config(listen: Iterable[str] = (DEFAULT_SERVER_ENDPOINT,), connect: Iterable[str] = (),
                   **kw) -> zenoh.Config:
-    """Device-server config: listens on tcp/127.0.0.1:7447 by default."""
+    """Device-server config: listens on `listen` (claddaemon-sim: `local_endpoint(bed)`)."""
     return zenoh_config("peer", listen, connect, **kw)
 
 
 def daemon_config(connect: Iterable[str] = (DEFAULT_SERVER_ENDPOINT,), listen: Iterable[str] = (),
                   **kw) -> zenoh.Config:
-    """Daemon config: connects to tcp/127.0.0.1:7447 (retrying), listens nowhere by default."""
+    """Daemon config: connects to `connect` (retrying), listens nowhere by default."""
     return zenoh_config("peer", listen, connect, **kw)
 
 

@@ -21,7 +21,7 @@ examples:
   claddaemon --sim --controller pid                      # paper's nominal patient at wall-clock pace
   claddaemon --sim --controller ilqg --speed max --duration 600 --summary-json out.json
   claddaemon --sim --speed 60 --rerun spawn              # live dashboard in the rerun viewer
-  claddaemon-sim --bed bed1 &  claddaemon --bed bed1 --transport zenoh   # devices in another process
+  claddaemon-sim --bed bed1 &  claddaemon --bed bed1 --transport zenoh   # devices in another process (private socket)
   claddaemon study paper --out results/                  # reproduce the paper's Table 1 and figures
 """
 
@@ -31,7 +31,8 @@ def run_parser() -> argparse.ArgumentParser:
         prog="claddaemon",
         description="Closed-loop anesthesia delivery daemon: reads a depth-of-anesthesia marker, "
                     "commands an infusion pump (PID, LQG or ILQG; Chakravarty et al., IFAC 2020). "
-                    "Subcommands: 'claddaemon study --help' (batch studies), 'claddaemon ctl --help' (operator commands).",
+                    "Subcommands: 'claddaemon study --help' (batch studies), 'claddaemon ctl --help' (operator commands), "
+                    "'claddaemon pki --help' (certificates for mTLS).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sim", action="store_true", help="simulate patient, pump and monitor (no hardware)")
     p.add_argument("--controller", choices=["pid", "lqg", "ilqg"], help="control law (default pid)")
@@ -47,7 +48,8 @@ def run_parser() -> argparse.ArgumentParser:
                    help="device transport: embedded (in-process sim; default with --sim), zenoh, serial")
     p.add_argument("--connect", metavar="ENDPOINT", action="append", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--ctl-listen", metavar="ENDPOINT", action="append",
-                   help="accept operator commands (claddaemon ctl) on this zenoh endpoint, e.g. tcp/127.0.0.1:7448")
+                   help="accept operator commands (claddaemon ctl) on this zenoh endpoint: 'local' (a unix socket "
+                        "in the private runtime directory) or tls/HOST:PORT with [security] certificates")
     p.add_argument("--pump-port", metavar="DEV", help="NE-1000 serial port, e.g. /dev/ttyUSB0")
     p.add_argument("--monitor-port", metavar="DEV", help="BIS Vista serial port")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "TARGET"),
@@ -102,6 +104,10 @@ def main(argv=None) -> int:
         from .ctl import main as ctl_main
 
         return ctl_main(argv[1:])
+    if argv and argv[0] == "pki":
+        from .pki import main as pki_main
+
+        return pki_main(argv[1:])
     a = run_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -84,8 +84,22 @@ class SimCfg:
     commands: list = dataclasses.field(default_factory=list)
 
 
+@dataclasses.dataclass
+class SecurityCfg:
+    """Transport security (docs/security.md).  No certificates: local unix sockets only."""
+
+    runtime_dir: str = ""  # private socket directory ("" = $XDG_RUNTIME_DIR/claddaemon or /tmp/claddaemon-<uid>)
+    ca: str = ""  # deployment CA certificate (claddaemon pki init)
+    cert: str = ""  # this process's certificate (claddaemon pki issue): daemon:<bed> / device:<bed> / operator:<n>
+    key: str = ""  # its private key (must be 0600)
+    operators: list = dataclasses.field(default_factory=list)  # operator names allowed to send ctl commands
+    stations: list = dataclasses.field(default_factory=list)  # station names allowed to read status
+    zenoh_config: str = ""  # an explicit zenoh JSON5 file for anything else (security keys are ours)
+
+
 SECTIONS = {"sim": SimCfg, "session": SessionCfg, "controller": ControllerCfg, "pump": PumpCfg,
-            "transport": TransportCfg, "output": OutputCfg}
+            "transport": TransportCfg, "output": OutputCfg,
+            "security": SecurityCfg}
 CHOICES = {
     ("session", "controller"): ("pid", "lqg", "ilqg"),
     ("controller", "q_reading"): ("scalar", "component"),
@@ -111,6 +125,7 @@ class Config:
     transport: TransportCfg = dataclasses.field(default_factory=TransportCfg)
     output: OutputCfg = dataclasses.field(default_factory=OutputCfg)
     sim: SimCfg = dataclasses.field(default_factory=SimCfg)
+    security: SecurityCfg = dataclasses.field(default_factory=SecurityCfg)
     safety: dict = dataclasses.field(default_factory=dict)  # validated by claddaemon.safety.SafetyConfig
 
     def set(self, section: str, key: str, value: Any, where: str = "command line") -> None:

@@ -42,14 +42,17 @@ exit codes:
 
 examples:
   claddaemon ctl status
-  claddaemon ctl --bed bed2 --connect tcp/127.0.0.1:7449 set-point 0.7
+  claddaemon ctl --bed bed2 set-point 0.7
   claddaemon ctl mode manual && claddaemon ctl manual-rate 5.0
   claddaemon ctl ack fallback
   claddaemon ctl mode auto
-  claddaemon ctl --config /etc/claddaemon/bed1.toml status   # bed and endpoint from the daemon's config
+  claddaemon ctl --config /etc/claddaemon/alice.toml status   # bed, endpoint, operator certificate
 
-The daemon answers only if it runs with [transport] ctl_listen = ["tcp/127.0.0.1:7448"]
-(or another address); the default --connect is tcp/127.0.0.1:7448.
+The daemon answers only if it runs with --ctl-listen local ([transport] ctl_listen = ["local"]:
+a unix socket in the private runtime directory, reachable by this user only) or a tls/ endpoint
+with certificates; the default --connect is "local".  With [security] certificates in --config
+(an operator certificate from 'claddaemon pki issue --role operator NAME') the daemon records
+the certificate's identity as the sender (docs/security.md).
 """
 
 
@@ -66,25 +69,38 @@ def _client_id() -> str:
 
 
 def send(cmd: str, value: Any = None, *, bed: str = DEFAULT_BED, connect=None,
-         timeout_s: float = DEFAULT_TIMEOUT_S, session=None) -> list[dict]:
+         timeout_s: float = DEFAULT_TIMEOUT_S, session=None, identity=None, runtime_dir: str = "") -> list[dict]:
     """Send one command (set_point, mode, manual_rate, ack_alarm, status) and return the replies.
 
     Each reply is a decoded dict: a "ctl.ack" ({"accepted", "reason", ...}) or an
     "error" ({"error", "message", "accepted": False}).  Raises NoDaemon if no
     server for `bed` is reachable on `connect` or none answers in timeout_s (wall s).
-    session: an open zenoh session to use instead of opening one.
+    session: an open zenoh session to use instead of opening one.  connect None: the bed's local
+    socket in the private runtime directory.  identity (claddaemon.security.Identity): an operator
+    or station certificate (mTLS); commands then go to clad/<bed>/ctl/cmd/<name>, the only key
+    the daemon's access control lets operator:<name> use.
     """
     import zenoh
 
     from adapters import zenoh_transport as zt
 
-    from .ctl_server import DEFAULT_CTL_ENDPOINT, K_CTL_ACK, ctl_alive_key, ctl_key
+    from .ctl_server import K_CTL_ACK, ctl_alive_key, ctl_key, ctl_status_key
+    from .security import ctl_endpoint
 
-    connect = list(connect or [DEFAULT_CTL_ENDPOINT])
+    connect = [ctl_endpoint(bed, runtime_dir) if e == "local" else e for e in (connect or ["local"])]
+    key = ctl_key(bed)
+    if cmd == "status":
+        key = ctl_status_key(bed)
+    elif identity is not None:
+        from .pki import parse_identity
+
+        role, name = parse_identity(identity.cn)
+        key = ctl_key(bed, name)
     deadline = time.monotonic() + timeout_s
     own = session is None
     if own:
-        session = zenoh.open(zt.zenoh_config("peer", connect=connect, retry_ms=(50, 250)))
+        session = zenoh.open(zt.zenoh_config("peer", connect=connect, retry_ms=(50, 250), identity=identity,
+                                             bed=bed))
     try:
         peer = zt.PeerWatcher(session, ctl_alive_key(bed)).start()
         try:
@@ -96,7 +112,7 @@ def send(cmd: str, value: Any = None, *, bed: str = DEFAULT_BED, connect=None,
             peer.close()
         remaining = max(0.1, deadline - time.monotonic())
         payload = zt.encode("ctl.cmd", 0, cmd=cmd, value=value, client=_client_id(), deadline_s=round(remaining, 3))
-        replies = session.get(ctl_key(bed), payload=payload, timeout=remaining, target=zenoh.QueryTarget.ALL,
+        replies = session.get(key, payload=payload, timeout=remaining, target=zenoh.QueryTarget.ALL,
                               consolidation=zenoh.ConsolidationMode.NONE)
         out: list[dict] = []
         for r in replies:
@@ -189,7 +205,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--bed", help=f"bed name, the key prefix clad/<bed>/ (default {DEFAULT_BED}, or the --config's)")
     p.add_argument("--connect", metavar="ENDPOINT", action="append",
                    help="endpoint the daemon's command server listens on (repeatable; default "
-                        "tcp/127.0.0.1:7448, or the --config's [transport] ctl_listen)")
+                        "'local' (the private unix socket), or the --config's [transport] ctl_listen)")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                    help=f"wall seconds to wait for the daemon and its answer (default {DEFAULT_TIMEOUT_S:g})")
     p.add_argument("--config", metavar="FILE", help="the daemon's TOML config: take bed and ctl_listen from it")
@@ -219,22 +235,25 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not a.timeout > 0:
         p.error("--timeout must be > 0 s")
-    bed, connect = a.bed, a.connect
+    bed, connect, ident, rdir = a.bed, a.connect, None, ""
     if a.config:
         from .config import ConfigError, load_config
+        from .security import identity_from
 
         try:
             cfg = load_config(a.config)
-        except ConfigError as e:
+            ident = identity_from(cfg.security)
+        except ValueError as e:
             print(f"claddaemon ctl: configuration error: {e}", file=sys.stderr)
             return EXIT_USAGE
         bed = bed or cfg.session.bed
         connect = connect or list(cfg.transport.ctl_listen) or None
+        rdir = cfg.security.runtime_dir
     bed = bed or DEFAULT_BED
     cmd = KINDS[a.command]
     value = getattr(a, "value", None)
     try:
-        replies = send(cmd, value, bed=bed, connect=connect, timeout_s=a.timeout)
+        replies = send(cmd, value, bed=bed, connect=connect, timeout_s=a.timeout, identity=ident, runtime_dir=rdir)
     except NoDaemon as e:
         print(f"claddaemon ctl: {e}", file=sys.stderr)
         return EXIT_NO_DAEMON

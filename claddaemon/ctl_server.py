@@ -1,9 +1,20 @@
-"""Operator commands over zenoh, daemon side: the queryable clad/<bed>/ctl/cmd.
+"""Operator commands over zenoh, daemon side: queryables clad/<bed>/ctl/cmd/** and clad/<bed>/ctl/status.
 
 The server has its own zenoh session, listening on `[transport] ctl_listen`
-(off by default; a deployment sets e.g. ["tcp/127.0.0.1:7448"]).  Peers do
-not forward, so `claddaemon ctl` connects straight to that endpoint.  Wildcard
-hosts (0.0.0.0, [::]) are refused; a non-loopback host is logged as a warning.
+(off by default; "local" = a unix socket in the private runtime directory,
+0700, so only this user can send commands).  Peers do not forward, so
+`claddaemon ctl` connects straight to that endpoint.  Endpoints follow
+claddaemon.security: wildcards refused in every spelling, a host other than
+loopback only over tls/ with [security] certificates.
+
+Who sent a command: with certificates (mTLS + access control) each operator
+named in [security] operators has its own key clad/<bed>/ctl/cmd/<name>, and
+the access control lets only the certificate operator:<name> query it, so the
+key a command arrives on is the sender's certificate identity (recorded as
+"operator:<name> (certificate)"); the payload's "client" field is ignored.
+Without certificates the sender is only known to run as this user (the socket
+directory is private) and its claimed name is recorded as a claim.
+clad/<bed>/ctl/status answers `status` only (station role).
 
 Each query is validated (schema, command, value type) on the zenoh thread,
 then executed on the asyncio loop thread with `ControlLoop.command` (which
@@ -18,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import logging
 import math
 import threading
@@ -42,9 +52,15 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 _MAX_TEXT = 128
 
 
-def ctl_key(bed: str) -> str:
-    """Key of the operator-command queryable: clad/<bed>/ctl/cmd."""
-    return f"{zt.BedKeys(bed).prefix}/ctl/cmd"
+def ctl_key(bed: str, who: str | None = None) -> str:
+    """Key of operator commands: clad/<bed>/ctl/cmd[/<who>] (who = the operator's name)."""
+    k = f"{zt.BedKeys(bed).prefix}/ctl/cmd"
+    return k if who is None else f"{k}/{zt.BedKeys(who).bed}"
+
+
+def ctl_status_key(bed: str) -> str:
+    """Key of status queries (stations and operators): clad/<bed>/ctl/status."""
+    return f"{zt.BedKeys(bed).prefix}/ctl/status"
 
 
 def ctl_alive_key(bed: str) -> str:
@@ -56,34 +72,12 @@ def ctl_alive_key(bed: str) -> str:
 # Validation
 # --------------------------------------------------------------------------
 
-def check_listen(endpoints) -> list[str]:
-    """Validate ctl_listen endpoints (<proto>/<host>:<port>); ValueError for a
-    malformed endpoint or a wildcard host; warns for a non-loopback host."""
-    out = []
-    for ep in endpoints:
-        if not isinstance(ep, str) or "/" not in ep:
-            raise ValueError(f"endpoint {ep!r}: expected <proto>/<host>:<port>, e.g. {DEFAULT_CTL_ENDPOINT}")
-        proto, addr = ep.split("/", 1)
-        addr = addr.split("#", 1)[0]
-        if proto in ("unixsock-stream",):
-            out.append(ep)
-            continue
-        host, sep, port = addr.rpartition(":")
-        if not sep or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"endpoint {ep!r}: needs a port 1-65535, e.g. {DEFAULT_CTL_ENDPOINT}")
-        h = host.strip("[]")
-        try:
-            ip = ipaddress.ip_address(h)
-        except ValueError:
-            ip = None
-        if h == "" or (ip is not None and ip.is_unspecified):
-            raise ValueError(f"endpoint {ep!r} would accept operator commands on ALL interfaces; "
-                             f"give one address, e.g. {DEFAULT_CTL_ENDPOINT}")
-        if not (h == "localhost" or (ip is not None and ip.is_loopback)):
-            log.warning("operator commands accepted from the network on %s: plain tcp has no authentication; "
-                        "use a trusted network or tls/", ep)
-        out.append(ep)
-    return out
+def check_listen(endpoints, secure: bool = False) -> list[str]:
+    """Validate ctl_listen endpoints (claddaemon.security.check_endpoints): ValueError for a
+    malformed endpoint, a wildcard host, or a non-loopback host without mTLS."""
+    from claddaemon.security import check_endpoints
+
+    return [e.text for e in check_endpoints(list(endpoints), secure=secure, what="ctl endpoint", listen=True)]
 
 
 def _text(x: Any, name: str) -> str:
@@ -175,10 +169,14 @@ class CtlServer:
     """
 
     def __init__(self, loop_, bed: str, session: zenoh.Session, aloop: asyncio.AbstractEventLoop,
-                 *, exec_timeout_s: float = EXEC_TIMEOUT_S, own_session: bool = True):
+                 *, exec_timeout_s: float = EXEC_TIMEOUT_S, own_session: bool = True,
+                 operators: tuple[str, ...] | None = None):
+        """operators: None = no certificates (one queryable on clad/<bed>/ctl/cmd/**, sender
+        unauthenticated); a tuple = mTLS + access control: one queryable per operator name."""
         self.loop_ = loop_
         self.bed = bed
         self.key = ctl_key(bed)
+        self.operators = operators
         self.session = session
         self.aloop = aloop
         self.exec_timeout_s = exec_timeout_s
@@ -194,8 +192,15 @@ class CtlServer:
     def start(self) -> "CtlServer":
         """Declare the queryable, then the liveliness token clad/<bed>/alive/ctl."""
         if self._queryable is None:
-            self._queryable = self.session.declare_queryable(self.key, zt.zenoh_callback(self._on_query),
-                                                             complete=True)
+            q = self.session.declare_queryable
+            if self.operators is None:
+                keys = [(f"{self.key}/**", None)]
+            else:
+                keys = [(ctl_key(self.bed, n), f"operator:{n}") for n in self.operators]
+            self._queryable = [q(k, zt.zenoh_callback(lambda query, w=who: self._on_query(query, w)), complete=True)
+                               for k, who in keys]
+            self._queryable.append(q(ctl_status_key(self.bed),
+                                     zt.zenoh_callback(lambda query: self._on_query(query, "status")), complete=True))
             self._token = self.session.liveliness().declare_token(ctl_alive_key(self.bed))
             log.info("operator commands for bed %r on %s", self.bed, self.key)
         return self
@@ -203,7 +208,7 @@ class CtlServer:
     def close(self) -> None:
         """Token first (clients see the daemon go), then queryable and session. Safe twice."""
         self._closing = True
-        for e in (self._token, self._queryable):
+        for e in [self._token] + list(self._queryable or []):
             if e is not None:
                 with contextlib.suppress(Exception):
                     e.undeclare()
@@ -224,7 +229,7 @@ class CtlServer:
             return self._seq
 
     def _reply(self, query: zenoh.Query, req: int, **fields) -> None:
-        query.reply(self.key, encode(K_CTL_ACK, self._next_seq(), req=req, bed=self.bed, **fields),
+        query.reply(query.key_expr, encode(K_CTL_ACK, self._next_seq(), req=req, bed=self.bed, **fields),
                     encoding=_JSON)
 
     def _reply_err(self, query: zenoh.Query, req: int | None, error: str, message: str) -> None:
@@ -233,24 +238,38 @@ class CtlServer:
                                    message=message, accepted=False, reason=message), encoding=_JSON)
 
     # ------------------------------------------------------------- queries
-    def _on_query(self, query: zenoh.Query) -> None:  # zenoh thread
+    def _on_query(self, query: zenoh.Query, who: str | None = None) -> None:  # zenoh thread
         with query:
             try:
-                self._handle(query)
+                self._handle(query, who)
             except Exception as e:  # never into zenoh
                 log.exception("bed %r: ctl query handling failed", self.bed)
                 self._reply_err(query, None, "internal", f"internal error: {type(e).__name__}: {e}")
 
-    def _handle(self, query: zenoh.Query) -> None:
+    def _sender(self, query: zenoh.Query, who: str | None, claimed: str | None) -> str:
+        """Who sent this query, for the record: the certificate identity bound to the key by the
+        access control, or (no certificates) the claim, marked as one."""
+        if who is not None:
+            return f"{who} (certificate)"
+        suffix = str(query.key_expr)[len(self.key):].strip("/")
+        name = claimed or suffix or "?"
+        return f"local user (unauthenticated; claims {name!r})"
+
+    def _handle(self, query: zenoh.Query, who: str | None = None) -> None:
         try:
             req = parse_request(query.payload)
         except SchemaError as e:
             self._malformed(query, str(e))
             return
+        if who == "status" and req["cmd"] != "status":
+            self._refused_key(query, req, f"{ctl_status_key(self.bed)} answers status only; commands go to "
+                              f"{ctl_key(self.bed)}/<operator>")
+            return
         if self._closing:
             self._reply_err(query, req["seq"], "unavailable", "daemon shutting down: not executed")
             return
-        cmd, value, who = req["cmd"], req["value"], req["client"] or "?"
+        cmd, value = req["cmd"], req["value"]
+        who = "status reader" if who == "status" else self._sender(query, who, req["client"])
         job = _Job(lambda: self._execute(cmd, value, who))
         try:
             self.aloop.call_soon_threadsafe(job.run)
@@ -280,6 +299,21 @@ class CtlServer:
             self.refused += 1
             log.warning("bed %r: %s %r from %s refused: %s", self.bed, cmd, value, who, reason)
         self._reply(query, req["seq"], cmd=cmd, value=value, accepted=bool(ok), reason=str(reason), t=t)
+
+    def _refused_key(self, query: zenoh.Query, req: dict, reason: str) -> None:
+        with self._lock:
+            self.refused += 1
+        log.warning("bed %r: %s refused: %s", self.bed, req["cmd"], reason)
+        with contextlib.suppress(RuntimeError):
+            self.aloop.call_soon_threadsafe(self._record_refused, req["cmd"], reason)
+        self._reply_err(query, req["seq"], "forbidden", reason)
+
+    def _record_refused(self, cmd: str, reason: str) -> None:
+        if self._not_accepting() is not None:
+            return
+        with contextlib.suppress(Exception):
+            self.loop_.event(self._now() or 0.0, "WARN", "operator_command_refused",
+                             f"{cmd} refused: {reason}", {"cmd": cmd, "reason": reason})
 
     def _malformed(self, query: zenoh.Query, reason: str) -> None:
         with self._lock:
@@ -347,18 +381,24 @@ async def open_ctl_server(cfg, stack: contextlib.AsyncExitStack, loop_) -> CtlSe
 
     from .config import ConfigError
 
+    from .security import ctl_endpoint, identity_from
+
     eps = list(cfg.transport.ctl_listen)
     if not eps:
         return None
+    bed = cfg.session.bed
     try:
-        eps = check_listen(eps)
+        ident = identity_from(cfg.security)
+        eps = [ctl_endpoint(bed, cfg.security.runtime_dir) if e == "local" else e for e in eps]
+        conf = zt.zenoh_config("peer", listen=check_listen(eps, secure=ident is not None), identity=ident, bed=bed)
     except ValueError as e:
         raise ConfigError(f"[transport] ctl_listen: {e}") from None
     try:
-        session = await asyncio.to_thread(zenoh.open, zt.zenoh_config("peer", listen=eps))
+        session = await asyncio.to_thread(zenoh.open, conf)
     except Exception as e:
         raise DeviceError(f"[transport] ctl_listen {eps}: cannot listen for operator commands: {e}") from None
-    server = CtlServer(loop_, cfg.session.bed, session, asyncio.get_running_loop())
+    server = CtlServer(loop_, bed, session, asyncio.get_running_loop(),
+                       operators=None if ident is None else tuple(ident.operators))
     stack.push_async_callback(server.aclose)
     server.start()
     return server

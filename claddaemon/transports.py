@@ -4,36 +4,50 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
+import os
 
 from .config import Config
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
-    """Daemon side over zenoh.  With a SimBed (`--sim --transport zenoh`) the bed is served in
-    this process on a free loopback port; without, connect to `claddaemon-sim` or real devices."""
+    """Daemon side over zenoh.  With a SimBed (`--sim --transport zenoh`) the bed is served in this
+    process on a unix socket of its own in the private runtime directory; without, connect to
+    `claddaemon-sim` or real devices: by default the bed's unix socket in the private runtime
+    directory, with [security] certificates the configured tls/ endpoints (mTLS + access control)."""
     from adapters import zenoh_transport as zt
+
+    from .config import ConfigError
+    from .security import EndpointError, identity_from, runtime_dir
 
     bed_id = cfg.session.bed
     connect = list(cfg.transport.zenoh_connect)
-    if bed is not None:
-        import zenoh
+    try:
+        ident = identity_from(cfg.security)
+        if ident is not None and ident.cn != f"daemon:{bed_id}":
+            raise EndpointError(f"[security] cert is {ident.cn!r}; the daemon of bed {bed_id!r} must be "
+                                f"daemon:{bed_id}")
+        if bed is not None:
+            import zenoh
 
-        from sim_devices.zenoh_server import BedServer
+            from sim_devices.zenoh_server import BedServer
 
-        ep = f"tcp/127.0.0.1:{_free_port()}"
-        srv_session = await asyncio.to_thread(zenoh.open, zt.server_config(listen=[ep]))
-        stack.callback(srv_session.close)
-        server = BedServer(bed, bed_id, srv_session)
-        stack.enter_context(server)
-        connect = [ep]
-    conf = zt.daemon_config(connect=connect or [zt.DEFAULT_SERVER_ENDPOINT], listen=list(cfg.transport.zenoh_listen))
+            # in-process devices: a private socket of this process (never a port other users can reach)
+            path = runtime_dir(cfg.security.runtime_dir) / f"embedded-{bed_id}-{os.getpid()}.sock"
+            ep = f"unixsock-stream/{path}"
+            srv_session = await asyncio.to_thread(zenoh.open, zt.server_config(listen=[ep]))
+            stack.callback(srv_session.close)
+            server = BedServer(bed, bed_id, srv_session)
+            stack.enter_context(server)
+            connect, ident = [ep], None
+        if not connect:
+            if ident is not None:
+                raise EndpointError("with [security] certificates give [transport] zenoh_connect = "
+                                    "[\"tls/HOST:PORT\"] (the device server's listener)")
+            connect = [zt.local_endpoint(bed_id, cfg.security.runtime_dir)]
+        conf = zt.daemon_config(connect=connect, listen=list(cfg.transport.zenoh_listen), identity=ident,
+                                bed=bed_id)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     # the daemon drives a simulated bed's time (embedded server or claddaemon-sim)
     link = zt.DaemonLink(bed_id, conf, timeout_s=cfg.pump.timeout_s, sim=True, open_timeout_s=cfg.transport.wait_s)
     try:
@@ -41,7 +55,7 @@ async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
     except Exception as e:
         from claddaemon.devices import DeviceError
 
-        raise DeviceError(f"zenoh bed {bed_id!r} at {connect or [zt.DEFAULT_SERVER_ENDPOINT]}: {e}") from e
+        raise DeviceError(f"zenoh bed {bed_id!r} at {connect}: {e}") from e
     stack.push_async_callback(link.close)
     return link.monitor, link.pump, link.clock
 

@@ -1,7 +1,11 @@
 """`claddaemon-sim`: serve a simulated bed (patient, pump, monitor) over zenoh.
 
-With default settings it listens on tcp/127.0.0.1:7447 and `claddaemon --bed B`
-(which connects there) finds it with no further flags.  The daemon drives the
+With default settings it listens on a unix socket in this user's private runtime
+directory (unixsock-stream/$XDG_RUNTIME_DIR/claddaemon/bed-B.sock, 0700) and
+`claddaemon --bed B` (which connects there) finds it with no further flags;
+another user cannot connect.  With [security] certificates (--config) it
+listens on tls/ endpoints only, mutual TLS and access control on
+(docs/security.md).  The daemon drives the
 bed's simulated time in every speed mode.
 """
 
@@ -23,7 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, help="noise seed (default 0)")
     p.add_argument("--config", help="the daemon's TOML config ([session] timing, V, scenario and [sim] faults "
                                     "are used)")
-    p.add_argument("--listen", action="append", help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", help="zenoh endpoint to listen on (default: unixsock-stream in the private runtime "
+                                          "directory; tls/HOST:PORT with [security] certificates)")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
@@ -40,7 +45,8 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"claddaemon-sim: configuration error: {e}", file=sys.stderr)
         return 2
-    from adapters.zenoh_transport import DEFAULT_SERVER_ENDPOINT, server_config
+    from adapters.zenoh_transport import local_endpoint, server_config
+    from claddaemon.security import EndpointError, identity_from
     from sim_devices.bed import SimBed
     from sim_devices.zenoh_server import serve
 
@@ -50,16 +56,26 @@ def main(argv=None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    listen = a.listen or [DEFAULT_SERVER_ENDPOINT]
     import zenoh
 
     try:
-        serve(bed, cfg.session.bed, server_config(listen=listen), stop=stop,
+        ident = identity_from(cfg.security)
+        if ident is not None and ident.cn != f"device:{cfg.session.bed}":
+            raise EndpointError(f"[security] cert is {ident.cn!r}; a simulated bed serves as device:{cfg.session.bed}")
+        if ident is not None and not a.listen:
+            raise EndpointError("with [security] certificates give --listen tls/HOST:PORT")
+        listen = a.listen or [local_endpoint(cfg.session.bed, cfg.security.runtime_dir)]
+        zcfg = server_config(listen=listen, identity=ident, bed=cfg.session.bed)
+    except ValueError as e:
+        print(f"claddaemon-sim: {e}", file=sys.stderr)
+        return 2
+    try:
+        serve(bed, cfg.session.bed, zcfg, stop=stop,
               ready=lambda s: print(f"claddaemon-sim: bed {cfg.session.bed!r} patient {patient.id} seed "
                                     f"{cfg.session.seed} on {', '.join(listen)}", flush=True))
     except zenoh.ZError as e:
         print(f"claddaemon-sim: cannot serve on {', '.join(listen)}: {e} (is another claddaemon-sim "
-              f"running? use --listen tcp/127.0.0.1:PORT)", file=sys.stderr)
+              f"running? use another --listen)", file=sys.stderr)
         return 3
     return 0
 

@@ -147,7 +147,7 @@ def test_parse_request_normalises_values():
     assert (r["seq"], r["cmd"], r["value"], r["client"], r["deadline_s"]) == (7, "manual_rate", 5.5, "me@host", 2)
 
 
-def test_check_listen_refuses_wildcards_and_warns_off_loopback(caplog):
+def test_check_listen_refuses_wildcards_and_plain_tcp_off_loopback(caplog):
     assert check_listen(["tcp/127.0.0.1:7448", "tcp/[::1]:7448", "tcp/localhost:7448"])
     for ep in ("tcp/0.0.0.0:7448", "tcp/[::]:7448", "tcp/:7448"):
         with pytest.raises(ValueError, match="ALL interfaces"):
@@ -155,9 +155,8 @@ def test_check_listen_refuses_wildcards_and_warns_off_loopback(caplog):
     for ep in ("127.0.0.1:7448", "tcp/127.0.0.1", "tcp/127.0.0.1:0", "tcp/127.0.0.1:http"):
         with pytest.raises(ValueError, match="endpoint"):
             check_listen([ep])
-    with caplog.at_level(logging.WARNING, logger="claddaemon.ctl"):
+    with pytest.raises(ValueError, match="not loopback.*tls/ with mutual TLS"):
         check_listen(["tcp/10.1.2.3:7448"])
-    assert "no authentication" in caplog.text
 
 
 def test_malformed_queries_get_error_replies_and_the_server_keeps_working(server, client, caplog):

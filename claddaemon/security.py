@@ -1,0 +1,340 @@
+"""Transport security: endpoint policy, private runtime directory, zenoh mTLS and access control.
+
+Two ways to run (docs/security.md):
+
+* **local** (no certificates; the default): every zenoh link is a
+  ``unixsock-stream/`` socket in a private runtime directory (0700, owned by
+  this user: ``$XDG_RUNTIME_DIR/claddaemon``, else ``/tmp/claddaemon-<uid>``,
+  or ``[security] runtime_dir``), so another user cannot connect.  Plain TCP
+  is accepted on loopback only (with a warning: any local user can connect).
+* **mTLS** (``[security] cert``/``key``/``ca`` set): every link is ``tls/``
+  with mutual authentication against the deployment CA (claddaemon/pki.py)
+  and zenoh access control deny-by-default, generated from the roles
+  (`acl`).  Only then may an endpoint leave the host.
+
+Endpoints are parsed, not pattern-matched: the host goes through `ipaddress`
+(and inet_aton for the legacy IPv4 forms "0", "127.1", "0x7f.1"), so every
+spelling of a wildcard (0, 0.0.0.0, ::, [::ffff:0.0.0.0], ...) is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import ipaddress
+import logging
+import os
+import socket
+import stat
+from pathlib import Path
+from typing import Any, Iterable
+
+log = logging.getLogger("claddaemon.security")
+
+PROTOS = ("tcp", "tls", "unixsock-stream")
+
+
+class EndpointError(ValueError):
+    """An endpoint that is malformed or not allowed; the message says why and what to use."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Endpoint:
+    """A parsed zenoh endpoint: proto, host (None for unix sockets), port, path, loopback."""
+
+    text: str
+    proto: str
+    host: str | None = None
+    port: int | None = None
+    path: str | None = None
+    loopback: bool = False
+
+    @property
+    def local(self) -> bool:
+        """Reachable from this host only (unix socket or loopback)."""
+        return self.proto == "unixsock-stream" or self.loopback
+
+
+def _ip(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    """The address a host literal stands for, including the legacy IPv4 forms getaddrinfo accepts."""
+    h = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ip = ipaddress.ip_address(h)
+    except ValueError:
+        try:
+            ip = ipaddress.IPv4Address(socket.inet_aton(h))  # "0", "127.1", "0x7f000001", "0177.0.0.1"
+        except (OSError, ValueError):
+            return None
+    if isinstance(ip, ipaddress.IPv6Address):
+        for v4 in (ip.ipv4_mapped, ip.sixtofour):
+            if v4 is not None:
+                return v4
+        if ip.packed[:12] == bytes(12) and ip != ipaddress.IPv6Address("::1"):  # ::a.b.c.d (IPv4-compatible)
+            return ipaddress.IPv4Address(ip.packed[12:])
+    return ip
+
+
+def parse_endpoint(text: str, what: str = "endpoint") -> Endpoint:
+    """Parse '<proto>/<host>:<port>' or 'unixsock-stream/<absolute path>'; EndpointError if malformed.
+
+    Wildcard and multicast hosts are refused here (they are never what a
+    device link or a command server needs); per-endpoint zenoh options
+    ('?...', '#...') are refused because they could override the TLS settings."""
+    if not isinstance(text, str) or "/" not in text:
+        raise EndpointError(f"{what} {text!r}: expected <proto>/<host>:<port> (tcp, tls) or "
+                            f"unixsock-stream/<path>")
+    proto, addr = text.split("/", 1)
+    if proto not in PROTOS:
+        raise EndpointError(f"{what} {text!r}: protocol {proto!r} not allowed; use one of {', '.join(PROTOS)}")
+    if "#" in addr or "?" in addr:
+        raise EndpointError(f"{what} {text!r}: per-endpoint options ('?', '#') are not accepted; "
+                            "put zenoh settings in [security] zenoh_config")
+    if proto == "unixsock-stream":
+        if not addr.startswith("/"):
+            raise EndpointError(f"{what} {text!r}: the socket path must be absolute")
+        return Endpoint(text, proto, path=addr)
+    host, sep, port = addr.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        raise EndpointError(f"{what} {text!r}: needs a port 1-65535, e.g. {proto}/127.0.0.1:7447")
+    if host == "":
+        raise EndpointError(f"{what} {text!r}: no host: that means ALL interfaces; give one address")
+    ip = _ip(host)
+    if ip is not None and ip.is_unspecified:
+        raise EndpointError(f"{what} {text!r}: {host} is a wildcard (ALL interfaces, {ip}); give one address, "
+                            f"e.g. {proto}/127.0.0.1:{port}")
+    if ip is not None and ip.is_multicast:
+        raise EndpointError(f"{what} {text!r}: {host} is a multicast address")
+    loop = host == "localhost" or (ip is not None and ip.is_loopback)
+    return Endpoint(text, proto, host=host, port=int(port), loopback=loop)
+
+
+def check_endpoints(endpoints: Iterable[str], *, secure: bool, what: str, listen: bool) -> list[Endpoint]:
+    """Parse and apply the policy: with mTLS (secure) every endpoint is tls/ (any host but a wildcard);
+    without, unix sockets (in a private directory) and loopback tcp only."""
+    out = []
+    for text in endpoints:
+        ep = parse_endpoint(text, what)
+        if secure:
+            if ep.proto != "tls":
+                raise EndpointError(f"{what} {text!r}: with [security] certificates every link is tls/ "
+                                    f"(mutual TLS + access control); got {ep.proto}/")
+        else:
+            if ep.proto == "tls":
+                raise EndpointError(f"{what} {text!r}: tls/ needs [security] ca, cert and key (mutual TLS)")
+            if not ep.local:
+                raise EndpointError(f"{what} {text!r}: {ep.host} is not loopback; a link that leaves this host "
+                                    "must be tls/ with mutual TLS and access control ([security] ca, cert, key)")
+            if ep.proto == "unixsock-stream":
+                check_private_dir(Path(ep.path).parent, create=True)
+            elif listen:
+                log.warning("%s %s: plain tcp on loopback: any local user can connect; the default "
+                            "unixsock-stream in a private directory cannot be reached by other users", what, text)
+        out.append(ep)
+    return out
+
+
+# --------------------------------------------------------------------------
+# Private runtime directory
+# --------------------------------------------------------------------------
+
+def runtime_dir(configured: str = "") -> Path:
+    """The private directory for local sockets: [security] runtime_dir, $CLADDAEMON_RUNTIME_DIR,
+    $XDG_RUNTIME_DIR/claddaemon, or /tmp/claddaemon-<uid>; created 0700 and checked."""
+    d = configured or os.environ.get("CLADDAEMON_RUNTIME_DIR", "")
+    if not d:
+        xdg = os.environ.get("XDG_RUNTIME_DIR", "")
+        d = os.path.join(xdg, "claddaemon") if xdg else f"/tmp/claddaemon-{os.geteuid()}"
+    return check_private_dir(Path(d), create=True)
+
+
+def check_private_dir(d: Path, create: bool = False) -> Path:
+    """d exists (created 0700 if `create`), is a real directory owned by this user, with no group/other access."""
+    if create and not d.exists():
+        d.mkdir(parents=True, mode=0o700, exist_ok=True)
+    try:
+        st = os.lstat(d)
+    except FileNotFoundError:
+        raise EndpointError(f"socket directory {d} does not exist") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise EndpointError(f"socket directory {d} is not a directory (a symlink?)")
+    if st.st_uid != os.geteuid():
+        raise EndpointError(f"socket directory {d} belongs to uid {st.st_uid}, not to this user "
+                            f"({os.geteuid()}): another user could have placed a fake device there")
+    if st.st_mode & 0o077:
+        raise EndpointError(f"socket directory {d} has mode {stat.S_IMODE(st.st_mode):04o}: other users could "
+                            f"connect; chmod 700 {d}")
+    return d
+
+
+def device_endpoint(bed: str, configured_dir: str = "") -> str:
+    """The default local endpoint of bed `bed`'s devices: unixsock-stream/<runtime dir>/bed-<bed>.sock."""
+    return f"unixsock-stream/{runtime_dir(configured_dir) / f'bed-{bed}.sock'}"
+
+
+def ctl_endpoint(bed: str, configured_dir: str = "") -> str:
+    """The default local endpoint of bed `bed`'s operator-command server."""
+    return f"unixsock-stream/{runtime_dir(configured_dir) / f'ctl-{bed}.sock'}"
+
+
+# --------------------------------------------------------------------------
+# mTLS + access control
+# --------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Identity:
+    """This process's certificate (mTLS) and who else the deployment has."""
+
+    ca: str
+    cert: str
+    key: str
+    operators: tuple[str, ...] = ()
+    stations: tuple[str, ...] = ()
+    zenoh_config: str = ""  # an explicit zenoh JSON5 file merged under ours
+
+    @property
+    def cn(self) -> str:
+        from .pki import common_name
+
+        return common_name(self.cert)
+
+
+def tls_dict(ident: Identity) -> dict[str, Any]:
+    """transport/link/tls of a peer that both listens and connects, mutual TLS on."""
+    return {"root_ca_certificate": ident.ca, "listen_certificate": ident.cert, "listen_private_key": ident.key,
+            "connect_certificate": ident.cert, "connect_private_key": ident.key,
+            "enable_mtls": True, "verify_name_on_connect": True}
+
+
+def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
+
+
+def acl(bed: str, operators: Iterable[str] = (), stations: Iterable[str] = ()) -> dict[str, Any]:
+    """zenoh access_control for bed `bed`, deny by default (every process of the bed uses the same).
+
+    Subjects are certificate common names (claddaemon/pki.py).  Flows are seen
+    from the process applying the rule: ingress = from that subject, egress = to it.
+
+    daemon:<bed>   queries pump/cmd and sim/advance; subscribes monitor, pump status;
+                   serves ctl (one queryable per operator + ctl/status)
+    device:<bed>   publishes monitor/sample and pump/status; answers pump/cmd, sim/advance
+    operator:<n>   queries clad/<bed>/ctl/cmd/<n> (its own key: the sender is its certificate)
+                   and ctl/status; reads monitor and pump status
+    station:<n>    queries ctl/status; reads monitor and pump status
+    """
+    p = f"clad/{bed}"
+    sample, status, pump, adv = f"{p}/monitor/sample", f"{p}/pump/status", f"{p}/pump/cmd", f"{p}/sim/advance"
+    alive, ctl_status = f"{p}/alive/**", f"{p}/ctl/status"
+    ops, sts = list(operators), list(stations)
+    lv_read = ["declare_liveliness_subscriber", "liveliness_query"]
+    rules = [
+        # daemon
+        _rule("daemon-in", "ingress", ["query"], [pump, adv]),
+        _rule("daemon-in-sub", "ingress", ["declare_subscriber"], [sample, status]),
+        _rule("daemon-in-alive", "ingress", ["liveliness_token"], [f"{p}/alive/daemon", f"{p}/alive/ctl"]),
+        _rule("any-in-alive-read", "ingress", lv_read, [alive]),
+        _rule("daemon-out", "egress", ["put"], [sample, status]),
+        _rule("daemon-out-reply", "egress", ["reply", "declare_queryable"], [pump, adv]),
+        _rule("any-out-alive", "egress", ["liveliness_token"], [alive]),
+        # device
+        _rule("device-in", "ingress", ["put"], [sample, status]),
+        _rule("device-in-reply", "ingress", ["reply", "declare_queryable"], [pump, adv]),
+        _rule("device-in-alive", "ingress", ["liveliness_token"],
+              [f"{p}/alive/monitor", f"{p}/alive/pump", f"{p}/alive/sim"]),
+        _rule("device-out", "egress", ["query"], [pump, adv]),
+        _rule("device-out-sub", "egress", ["declare_subscriber"], [sample, status]),
+        # readers (operator, station): status and telemetry
+        _rule("reader-in-sub", "ingress", ["declare_subscriber"], [sample, status]),
+        _rule("reader-in-status", "ingress", ["query"], [ctl_status]),
+        _rule("reader-out", "egress", ["put"], [sample, status]),
+        _rule("reader-out-status", "egress", ["reply", "declare_queryable"], [ctl_status]),
+    ]
+    subjects = [{"id": "daemon", "cert_common_names": [f"daemon:{bed}"]},
+                {"id": "device", "cert_common_names": [f"device:{bed}"]}]
+    policies = [
+        {"rules": ["daemon-in", "daemon-in-sub", "daemon-in-alive", "any-in-alive-read", "daemon-out",
+                   "daemon-out-reply", "any-out-alive"], "subjects": ["daemon"]},
+        {"rules": ["device-in", "device-in-reply", "device-in-alive", "any-in-alive-read", "device-out",
+                   "device-out-sub", "any-out-alive"], "subjects": ["device"]},
+    ]
+    # the daemon's command server answers each operator on its own key (ingress query there,
+    # egress reply/declare_queryable): the key a command arrives on names the certificate
+    for n in ops:
+        key = f"{p}/ctl/cmd/{n}"
+        rules += [_rule(f"op-{n}-in", "ingress", ["query"], [key]),
+                  _rule(f"op-{n}-out", "egress", ["reply", "declare_queryable"], [key])]
+        subjects.append({"id": f"operator-{n}", "cert_common_names": [f"operator:{n}"]})
+        policies.append({"rules": [f"op-{n}-in", f"op-{n}-out", "reader-in-sub", "reader-in-status",
+                                   "reader-out", "reader-out-status", "any-in-alive-read", "any-out-alive"],
+                         "subjects": [f"operator-{n}"]})
+    if sts:
+        subjects.append({"id": "stations", "cert_common_names": [f"station:{n}" for n in sts]})
+        policies.append({"rules": ["reader-in-sub", "reader-in-status", "reader-out", "reader-out-status",
+                                   "any-in-alive-read", "any-out-alive"], "subjects": ["stations"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def secure_config_dict(base: dict[str, Any], ident: Identity, bed: str) -> dict[str, Any]:
+    """`base` (our zenoh config dict) with mTLS and the bed's access control, over an explicit
+    zenoh config file if the deployment gives one (ours wins for every security key)."""
+    d: dict[str, Any] = {}
+    if ident.zenoh_config:
+        d = _load_json5(ident.zenoh_config)
+    _merge(d, base)
+    d.setdefault("transport", {}).setdefault("link", {})["tls"] = tls_dict(ident)
+    d["access_control"] = acl(bed, ident.operators, ident.stations)
+    return d
+
+
+def _merge(dst: dict, src: dict) -> None:
+    for k, v in src.items():
+        if isinstance(v, dict) and isinstance(dst.get(k), dict):
+            _merge(dst[k], v)
+        else:
+            dst[k] = v
+
+
+def _load_json5(path: str) -> dict[str, Any]:
+    """An explicit zenoh config file, read through zenoh's own JSON5 parser."""
+    import json
+
+    import zenoh
+
+    try:
+        text = Path(path).read_text()
+        cfg = zenoh.Config.from_json5(text)
+    except OSError as e:
+        raise EndpointError(f"[security] zenoh_config {path}: cannot read ({e.strerror or e})") from None
+    except Exception as e:  # zenoh's parse error
+        raise EndpointError(f"[security] zenoh_config {path}: not a valid zenoh config: {e}") from None
+    return json.loads(cfg.get_json(""))
+
+
+def identity_from(sec) -> Identity | None:
+    """The mTLS identity of a [security] section (claddaemon.config.SecurityCfg), None without
+    certificates; EndpointError if only part is given, a file is missing or the key is readable by others."""
+    given = {k: getattr(sec, k) for k in ("ca", "cert", "key")}
+    if not any(given.values()):
+        return None
+    missing = [k for k, v in given.items() if not v]
+    if missing:
+        raise EndpointError(f"[security] needs ca, cert and key together (missing: {', '.join(missing)})")
+    for k, v in given.items():
+        if not Path(v).is_file():
+            raise EndpointError(f"[security] {k} = {v!r}: no such file")
+    mode = stat.S_IMODE(os.stat(given["key"]).st_mode)
+    if mode & 0o077:
+        raise EndpointError(f"[security] key {given['key']}: mode {mode:04o} lets other users read the private "
+                            f"key; chmod 600 {given['key']}")
+    from .pki import PKIError, common_name, parse_identity
+
+    try:
+        parse_identity(common_name(given["cert"]))
+    except (PKIError, ValueError) as e:
+        raise EndpointError(f"[security] cert {given['cert']}: {e}") from None
+    for n in list(sec.operators) + list(sec.stations):
+        if not isinstance(n, str) or not n or not all(c.isalnum() or c in "_.-" for c in n):
+            raise EndpointError(f"[security] operators/stations: name {n!r}: use letters, digits, '_', '-', '.'")
+    return Identity(ca=str(Path(given["ca"]).resolve()), cert=str(Path(given["cert"]).resolve()),
+                    key=str(Path(given["key"]).resolve()), operators=tuple(sec.operators),
+                    stations=tuple(sec.stations), zenoh_config=sec.zenoh_config)
