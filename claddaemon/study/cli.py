@@ -11,6 +11,7 @@ from ..control.design import KINDS, PAPER_DESIGNS, ControllerDesign, DesignBasis
 from ..model import NOMINAL
 from ..scenario import PAPER, ScenarioError, load_scenario
 from .paper import PAPER_TUS, PAPER_VS, paper_findings, write_outputs
+from .engine import ENGINES, default_engine
 from .runner import Progress, run_study
 
 
@@ -43,6 +44,9 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--anti-windup", choices=["clamp", "none", "conditional"], default="clamp",
                        help="integrator anti-windup of PID and ILQG: clamp = the paper's (default); "
                             "none, conditional: to study its effect (docs/reproduction.md)")
+        q.add_argument("--engine", choices=list(ENGINES), default=None,
+                       help="numba: the compiled kernel (default when numba is installed); "
+                            "numpy: the reference engine (the daemon's code path)")
         if name == "run":
             q.add_argument("--design", type=_design, action="append", metavar="SPEC",
                            help="pid | lqg:RHO | ilqg:RHO:KI (repeatable; default: the paper's five)")
@@ -69,12 +73,21 @@ def main(argv=None) -> int:
         Ty = a.Ty
     basis = DesignBasis(q_reading=a.q_reading, noise_model=scenario.noise_model, kf_input=a.kf_input,
                         anti_windup=a.anti_windup)
+    engine = a.engine or default_engine()
+    if engine == "numba":
+        from . import kernel
+
+        if not kernel.AVAILABLE:
+            print("claddaemon study: --engine numba needs numba (pip install numba); use --engine numpy",
+                  file=sys.stderr)
+            return 2
     patients = [NOMINAL] + cohort
     n = len(designs) * len(Tus) * len(Vs) * len(patients)
     print(f"{n} sessions: {len(designs)} designs x T_u {Tus} s x V {Vs} x {len(patients)} patients "
-          f"(nominal + {len(cohort)}), scenario {scenario.name!r}, seed {a.seed}", file=sys.stderr)
+          f"(nominal + {len(cohort)}), scenario {scenario.name!r}, seed {a.seed}, engine {engine}", file=sys.stderr)
     try:
-        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, traces=True, progress=Progress())
+        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, traces=True, progress=Progress(),
+                        engine=engine)
     except ValueError as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
@@ -84,6 +97,10 @@ def main(argv=None) -> int:
         failed = [f"{name} ({detail})" for name, ok, detail in found if not ok]
         print(f"paper's findings: {len(found) - len(failed)} of {len(found)} hold (table1.md)"
               + "".join(f"\n  does not hold: {f}" for f in failed), file=sys.stderr)
+    if engine == "numba":
+        from . import kernel
+
+        print(kernel.compile_report(), file=sys.stderr)
     print(f"simulated {res.patient_steps} patient-steps in {res.sim_seconds:.2f} s "
           f"({1e6 * res.sim_seconds / res.patient_steps:.3f} us per patient-step)", file=sys.stderr)
     for name, p in paths.items():

@@ -1,24 +1,45 @@
-"""Vectorised study engine: many lanes (patient x design x noise) in lock-step.
+"""Study engine: many lanes (patient x design x noise) through one scenario at one timing.
 
-Lanes that share a timing (T_u, T_y) run together; each step advances one
-nonlinear Plant for all lanes and calls the shared `control_step` once per
-controller family.  Results hold per-lane metrics and (optionally) traces.
+Two engines give the same numbers (tests/test_study_kernel.py):
+
+* "numpy", the reference: lanes in lock-step; each step advances one nonlinear
+  Plant for all lanes and calls the shared `control_step` once per controller
+  family (the daemon's code path).
+* "numba" (default when numba is importable): the fused compiled loops of
+  study/kernel.py, fed with the parameters of the same controller objects.
+
+Results hold per-lane metrics and (optionally) traces.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time as _time
 
 import numpy as np
 
 from ..control.design import ControllerDesign, DesignBasis, build_controllers
-from ..model import Patient, Plant
+from ..model import Patient, Plant, pk_matrices, zoh, zoh_cached
 from ..noise import NoiseStream
 from ..control.lqg_design import measurement_variance
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing, control_step, saturate
-from .metrics import session_metrics
+from . import kernel as _kernel
+from .metrics import lane_metrics, session_metrics
+
+log = logging.getLogger(__name__)
+ENGINES = ("numba", "numpy")
+
+
+def default_engine() -> str:
+    """'numba' when it is importable, else 'numpy' (logged once)."""
+    if _kernel.AVAILABLE:
+        return "numba"
+    if not getattr(default_engine, "_said", False):
+        log.warning("numba is not importable: the study runs on the numpy reference engine (slower)")
+        default_engine._said = True
+    return "numpy"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,11 +55,12 @@ class LaneResults:
     timing: Timing
     plan: SessionPlan
     metrics: dict[str, np.ndarray]
-    y: np.ndarray | None = None  # (ticks, n) measured marker at ticks
+    y: np.ndarray | None = None  # (ticks, n) measured marker at ticks (a view of (n, ticks) for numba)
     y_true: np.ndarray | None = None
     u: np.ndarray | None = None  # (ticks, n) applied rate
     u_c: np.ndarray | None = None
-    sim_seconds: float = 0.0
+    sim_seconds: float = 0.0  # wall time of the simulation (no metrics, no noise generation)
+    sim_cpu_seconds: float = 0.0  # the same as CPU time of this thread (robust on a loaded machine)
 
     @property
     def patient_steps(self) -> int:
@@ -57,14 +79,33 @@ def lane_noise(lanes: list[Lane], plan: SessionPlan, seed: int) -> np.ndarray:
     return out
 
 
+def patient_noise(patients: list[Patient], plan: SessionPlan, seed: int) -> np.ndarray:
+    """(n_patients, n_samples) standard-normal monitor noise, one stream per (seed, patient, T_y)."""
+    out = np.empty((len(patients), plan.n_samples))
+    for i, p in enumerate(patients):
+        out[i] = NoiseStream(seed, p.id, plan.timing.ty_s).draws(plan.n_samples)
+    return out
+
+
 def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int = 0,
               basis: DesignBasis | None = None, traces: bool = True, estimator: str = "steady",
-              progress=None) -> LaneResults:
+              progress=None, engine: str | None = None) -> LaneResults:
     """Simulate all lanes (same timing) through the scenario.
 
-    progress(fraction) is called about 20 times during the run if given.
+    engine: "numba" | "numpy" | None (default_engine()).  progress(fraction) is
+    called about 20 times during the run if given (numpy engine; the kernel
+    reports once per family).
     """
     basis = basis or DesignBasis(q_reading="scalar", noise_model=scenario.noise_model)
+    engine = engine or default_engine()
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
+    if engine == "numba":
+        if not _kernel.AVAILABLE:
+            raise ValueError("engine 'numba' needs numba (pip install numba); use engine 'numpy'")
+        if estimator != "steady":
+            raise ValueError(f"the numba engine runs the steady-state estimator, not {estimator!r}; use engine 'numpy'")
+        return _run_kernel(lanes, scenario, timing, seed, basis, traces, progress)
     plan = SessionPlan(scenario, timing)
     n = len(lanes)
     plant = Plant([ln.patient for ln in lanes])
@@ -89,7 +130,7 @@ def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int =
     fresh = False
     every = max(1, plan.n_steps // 20)
     dfac = [plan.output_factor(plan.step_time(j * sps)) for j in range(plan.n_samples)]
-    t0 = _time.perf_counter()
+    t0, c0 = _time.perf_counter(), _time.thread_time()
     for step in range(plan.n_steps):
         if progress is not None and step % every == 0:
             progress(step / plan.n_steps)
@@ -114,9 +155,93 @@ def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int =
             for ctrl, sl in groups:
                 ctrl.propagate(u[sl], Tu)
         plant.advance(u, base)
-    sim_s = _time.perf_counter() - t0
+    sim_s, sim_c = _time.perf_counter() - t0, _time.thread_time() - c0
     ysig = Y if scenario.metric_signal == "measured" else YT
     if ysig is None:
         raise ValueError("metric_signal 'true' needs traces=True")
     metrics = session_metrics(plan.t, ysig, plan.y_sp, U, ~plan.induction)
-    return LaneResults(lanes, timing, plan, metrics, Y if traces else None, YT, U if traces else None, UC, sim_s)
+    return LaneResults(lanes, timing, plan, metrics, Y if traces else None, YT, U if traces else None, UC, sim_s, sim_c)
+
+
+_N_STEPS_ARG = 18  # position of n_steps in the kernels' arguments
+
+
+def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis,
+                traces: bool, progress=None) -> LaneResults:
+    """run_lanes on the compiled kernels: same controllers, noise, plan; traces lanes-first."""
+    plan = SessionPlan(scenario, timing)
+    n = len(lanes)
+    T = plan.n_ticks
+    # patients: one plant discretisation and one noise stream per distinct patient
+    rows: dict[str, int] = {}
+    pats: list[Patient] = []
+    for ln in lanes:
+        if ln.patient.id not in rows:
+            rows[ln.patient.id] = len(pats)
+            pats.append(ln.patient)
+    pat = np.array([rows[ln.patient.id] for ln in lanes], dtype=np.int64)
+    mats = [pk_matrices(p) for p in pats]
+    base = plan.base_ms / 60000.0
+    Ad, Bd = zoh(np.stack([m[0] for m in mats]), np.stack([m[1] for m in mats]), base)
+    Ad, Bd = np.ascontiguousarray(Ad), np.ascontiguousarray(Bd)
+    x50 = np.array([p.x50 for p in pats])
+    gam = np.array([p.gamma for p in pats])
+    e0 = np.array([p.e0 for p in pats])
+    emax = np.array([p.emax for p in pats])
+    unit = bool(np.all(e0 == 0.0) and np.all(emax == 1.0))
+    u_max = np.array([ln.patient.u_max for ln in lanes])
+    u_ind = scenario.induction_frac * u_max
+    groups = build_controllers([ln.design for ln in lanes], timing.Tu, timing.Ty, [ln.V for ln in lanes],
+                               u_max, basis, "steady")
+    z_noise = patient_noise(pats, plan, seed)
+    nscale = np.array([np.sqrt(measurement_variance(ln.V, timing.Ty, scenario.noise_model)) for ln in lanes])
+    dfac = np.array([plan.output_factor(plan.step_time(j * plan.steps_per_sample)) for j in range(plan.n_samples)])
+    jumps = sorted(plan.state_jumps().items())
+    jstep = np.array([k for k, _ in jumps], dtype=np.int64)
+    jfac = np.array([f for _, f in jumps], dtype=float)
+    ysp = np.ascontiguousarray(plan.y_sp, dtype=float)
+    induction = np.ascontiguousarray(plan.induction)
+    want_yt = traces or scenario.metric_signal == "true"
+    Y = np.empty((n, T))
+    U = np.empty((n, T))
+    YT = np.empty((n, T)) if want_yt else np.empty((0, T))
+    aw = _kernel.AW_MODES[basis.anti_windup]
+    common = (Ad, Bd, x50, gam, e0, emax, unit, z_noise)
+    sim_s = sim_c = 0.0
+    for gi, (ctrl, sl) in enumerate(groups):
+        idx = np.arange(n)[sl]
+        contiguous = isinstance(sl, slice)
+        Yg, Ug = (Y[sl], U[sl]) if contiguous else (np.empty((idx.size, T)), np.empty((idx.size, T)))
+        YTg = (YT[sl] if contiguous else np.empty((idx.size, T))) if want_yt else YT
+        head = (pat[idx], *common, nscale[idx], dfac, jstep, jfac, ysp, induction, plan.first_closed,
+                plan.steps_per_tick, plan.steps_per_sample, plan.n_steps, ctrl.u_max, u_ind[idx])
+        if ctrl.kind == "pid":
+            fam = (ctrl.Kp, ctrl.Ki, ctrl.kd_tf, ctrl.u_o, np.exp(-timing.Tu / ctrl.Tf), timing.Tu, aw)
+            fn, name = _kernel.pid_kernel, "pid_kernel"
+        else:
+            vals = sorted(set(ysp.tolist()))
+            sps = [ctrl._setpoint(v) for v in vals]
+            FF = np.ascontiguousarray(np.stack([np.broadcast_to(s[3], (idx.size,)) for s in sps]), dtype=float)
+            CX = np.array([float(s[2]) for s in sps])
+            spi = np.searchsorted(np.array(vals), ysp).astype(np.int64)
+            Fm, Gm = zoh_cached(ctrl.model.A, ctrl.model.B, timing.Tu)
+            fam = (np.ascontiguousarray(ctrl.Kc), ctrl.KI, np.ascontiguousarray(ctrl.est.L), FF, CX, spi,
+                   np.ascontiguousarray(Fm), np.ascontiguousarray(Gm), float(ctrl.est.c4), timing.Tu, aw,
+                   _kernel.KF_INPUTS[ctrl.kf_input], bool(ctrl.feedthrough))
+            fn, name = _kernel.lqg_kernel, "lqg_kernel"
+        warm = list(head)
+        warm[_N_STEPS_ARG] = 0  # same types, no steps: compile or load the cache outside the timing
+        _kernel.timed_call(name, fn, *warm, *fam, Yg, Ug, YTg, want_yt)
+        t1, c1 = _time.perf_counter(), _time.thread_time()
+        fn(*head, *fam, Yg, Ug, YTg, want_yt)
+        sim_s, sim_c = sim_s + _time.perf_counter() - t1, sim_c + _time.thread_time() - c1
+        if not contiguous:
+            Y[idx], U[idx] = Yg, Ug
+            if want_yt:
+                YT[idx] = YTg
+        if progress is not None:
+            progress((gi + 1) / len(groups))
+    ysig = Y if scenario.metric_signal == "measured" else YT
+    metrics = lane_metrics(plan.t, ysig, plan.y_sp, U, ~plan.induction)
+    return LaneResults(lanes, timing, plan, metrics, Y.T if traces else None, YT.T if traces else None,
+                       U.T if traces else None, None, sim_s, sim_c)

@@ -26,6 +26,7 @@ class StudyResult:
     groups: list[LaneResults]  # one per T_u
     sim_seconds: float
     patient_steps: int
+    sim_cpu_seconds: float = 0.0
 
     def session_rows(self) -> list[dict]:
         rows = []
@@ -61,25 +62,26 @@ class StudyResult:
 
 def run_study(patients: list[Patient], designs: list[ControllerDesign], Tus_s: list[float], Vs: list[float],
               scenario: Scenario, seed: int = 0, basis: DesignBasis | None = None, Ty_s: float | None = None,
-              traces: bool = True, progress=None) -> StudyResult:
+              traces: bool = True, progress=None, engine: str | None = None) -> StudyResult:
     """All (design, T_u, V, patient) sessions; lanes of one T_u run together.
 
-    progress(fraction_done, label) is called during the run.
+    progress(fraction_done, label) is called during the run; engine: see engine.run_lanes.
     """
     groups = []
-    sim = 0.0
+    sim = cpu = 0.0
     steps = 0
     total = len(Tus_s)
     for gi, Tu in enumerate(Tus_s):
         lanes = [Lane(p, d, V) for d in designs for V in Vs for p in patients]
         cb = None if progress is None else (lambda f, gi=gi, Tu=Tu: progress((gi + f) / total, f"T_u = {Tu:g} s"))
-        r = run_lanes(lanes, scenario, Timing(Tu, Ty_s, Vs[0]), seed, basis, traces=traces, progress=cb)
+        r = run_lanes(lanes, scenario, Timing(Tu, Ty_s, Vs[0]), seed, basis, traces=traces, progress=cb, engine=engine)
         groups.append(r)
         sim += r.sim_seconds
+        cpu += r.sim_cpu_seconds
         steps += r.patient_steps
     if progress is not None:
         progress(1.0, "done")
-    return StudyResult(groups, sim, steps)
+    return StudyResult(groups, sim, steps, cpu)
 
 
 def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:

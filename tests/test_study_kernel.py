@@ -1,0 +1,158 @@
+"""The compiled study kernel (engine "numba") against the numpy reference engine.
+
+Both engines run the paper's full grid once per session (module fixtures; the kernel's
+compilation is cached on disk by numba, so only a fresh checkout pays ~2 s for it).
+"""
+
+import numpy as np
+import pytest
+
+from claddaemon.cohort import load_cohort
+from claddaemon.control.design import PAPER_DESIGNS, ControllerDesign, DesignBasis
+from claddaemon.model import NOMINAL
+from claddaemon.scenario import PAPER, Disturbance
+from claddaemon.session import Timing
+from claddaemon.study import kernel
+from claddaemon.study.engine import Lane, run_lanes
+
+pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed (it is a dependency: "
+                                "this only happens in a hand-made environment)")
+PATS = [NOMINAL] + load_cohort()
+VS = (1e-6, 1e-4)
+CHAOTIC = {d for d in PAPER_DESIGNS if d.rho == 1e13}
+
+
+def _both(lanes, scenario=PAPER, timing=Timing(5.0, None, 1e-6), basis=None, traces=True):
+    return (run_lanes(lanes, scenario, timing, 0, basis, traces=traces, engine="numba"),
+            run_lanes(lanes, scenario, timing, 0, basis, traces=traces, engine="numpy"))
+
+
+@pytest.fixture(scope="module", params=[5.0, 10.0], ids=["Tu5", "Tu10"])
+def paper_group(request):
+    lanes = [Lane(p, d, V) for d in PAPER_DESIGNS for V in VS for p in PATS]
+    return lanes, _both(lanes, timing=Timing(request.param, None, 1e-6))
+
+
+def _cells(lanes):
+    cells: dict = {}
+    for i, ln in enumerate(lanes):
+        cells.setdefault((ln.design, ln.V), []).append(i)
+    return cells
+
+
+def test_kernel_equals_numpy_engine_on_every_regular_paper_configuration(paper_group):
+    lanes, (k, r) = paper_group
+    checked = 0
+    for (d, V), idx in _cells(lanes).items():
+        if d in CHAOTIC:
+            continue
+        np.testing.assert_allclose(k.y[:, idx], r.y[:, idx], rtol=1e-12, atol=1e-12, err_msg=f"y {d.label} V={V}")
+        np.testing.assert_allclose(k.u[:, idx], r.u[:, idx], rtol=1e-12, atol=1e-12, err_msg=f"u {d.label} V={V}")
+        for m in k.metrics:
+            np.testing.assert_allclose(k.metrics[m][idx], r.metrics[m][idx], rtol=1e-10, atol=1e-10,
+                                       err_msg=f"{m} {d.label} V={V}")
+        checked += 1
+    assert checked == 6
+
+
+def test_kernel_matches_numpy_engine_on_the_chaotic_rho_1e13_rows(paper_group):
+    # Why not 1e-12 here: the rho = 1e13 loops (LQG, ILQG) saturate bang-bang under noise, and a
+    # difference in the last bit grows into a different trace within hours of session time.  The two
+    # engines differ in the last bit by construction: numpy's np.power is its own SIMD routine, the
+    # kernel calls libm's pow (about 5 % of values differ by 1 ulp); the reference's Kalman predict is
+    # a BLAS matmul (CPU-dependent FMA use), the kernel sums in order.  Measured: the numpy engine
+    # against ITSELF with the noise scaled by (1 + 2**-52) moves these rows' cohort medians by up to
+    # 0.045 points and single sessions by up to 0.21 points; kernel vs numpy: medians up to 0.03,
+    # min/max up to 0.07.  So the Table 1 entries (median, min, max over the cohort, nominal excluded)
+    # are held to 0.05 (median) and 0.1 points (min, max: the table's printed precision).
+    lanes, (k, r) = paper_group
+    for (d, V), idx in _cells(lanes).items():
+        if d not in CHAOTIC:
+            continue
+        coh = [i for i in idx if lanes[i].patient.id != NOMINAL.id]
+        for m in ("inacc", "bias", "uavg"):
+            a, b = k.metrics[m][coh], r.metrics[m][coh]
+            assert abs(np.median(a) - np.median(b)) < 0.05, (d.label, V, m)
+            assert abs(a.min() - b.min()) < 0.1 and abs(a.max() - b.max()) < 0.1, (d.label, V, m)
+        # the traces do start equal: the first hour (before the divergence) agrees to 1e-9
+        np.testing.assert_allclose(k.y[:100, idx], r.y[:100, idx], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("aw", ["clamp", "none", "conditional"])
+@pytest.mark.parametrize("kf_input", ["applied", "applied-integral", "lqg"])
+def test_kernel_equals_numpy_for_every_anti_windup_and_estimator_input(aw, kf_input):
+    sc = PAPER.replace(duration_min=120.0, setpoints=((0.0, 0.8), (60.0, 0.6)),
+                       disturbances=(Disturbance(30.0, 2.0), Disturbance(80.0, 0.5)))
+    designs = [PAPER_DESIGNS[0], PAPER_DESIGNS[2], PAPER_DESIGNS[4], ControllerDesign("ilqg", 1e6, 5.0)]
+    lanes = [Lane(p, d, 1e-4) for d in designs for p in PATS[:6]]
+    k, r = _both(lanes, sc, Timing(5.0, None, 1e-4), DesignBasis(anti_windup=aw, kf_input=kf_input))
+    np.testing.assert_allclose(k.y, r.y, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(k.u, r.u, rtol=1e-12, atol=1e-12)
+    assert np.any(k.u == 0.0)  # saturation (and so the anti-windup) is exercised
+
+
+def test_kernel_equals_numpy_with_state_disturbance_slow_monitor_feedthrough_and_true_metric():
+    sc = PAPER.replace(duration_min=90.0, disturbance_mode="state", metric_signal="true",
+                       disturbances=(Disturbance(20.0, 2.0), Disturbance(50.0, 0.5, duration_min=3.0)))
+    lanes = [Lane(p, d, 1e-4) for d in (PAPER_DESIGNS[0], PAPER_DESIGNS[4]) for p in PATS[:4]]
+    basis = DesignBasis(feedthrough=True)
+    k, r = _both(lanes, sc, Timing(5.0, 10.0, 1e-4), basis)  # T_y = 2 T_u: held samples, fresh every other tick
+    np.testing.assert_allclose(k.y, r.y, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(k.y_true, r.y_true, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(k.u, r.u, rtol=1e-12, atol=1e-12)
+    for m in k.metrics:
+        np.testing.assert_allclose(k.metrics[m], r.metrics[m], rtol=1e-10, atol=1e-10)
+
+
+def test_a_lane_gives_the_same_bits_alone_or_in_any_batch():
+    lanes = [Lane(p, d, 1e-4) for d in PAPER_DESIGNS for p in PATS[:5]]
+    sc = PAPER.replace(duration_min=60.0)
+    batch = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 3, engine="numba")
+    for i in (0, 7, 13, 24):
+        alone = run_lanes([lanes[i]], sc, Timing(5.0, None, 1e-4), 3, engine="numba")
+        assert np.array_equal(alone.y[:, 0], batch.y[:, i]) and np.array_equal(alone.u[:, 0], batch.u[:, i])
+
+
+def test_engine_choice_is_checked():
+    with pytest.raises(ValueError, match="engine must be one of"):
+        run_lanes([Lane(NOMINAL, PAPER_DESIGNS[0], 1e-6)], PAPER, Timing(), engine="fortran")
+    with pytest.raises(ValueError, match="steady-state estimator"):
+        run_lanes([Lane(NOMINAL, PAPER_DESIGNS[1], 1e-6)], PAPER, Timing(), engine="numba", estimator="filterpy")
+
+
+def test_compile_report_says_how_the_kernels_were_loaded():
+    run_lanes([Lane(NOMINAL, d, 1e-6) for d in PAPER_DESIGNS[:2]], PAPER.replace(duration_min=10.0), Timing(),
+              engine="numba")
+    rep = kernel.compile_report()
+    assert "pid_kernel" in rep and "lqg_kernel" in rep and ("cache" in rep or "compiled" in rep)
+
+
+def test_an_unwritable_install_caches_the_kernels_in_the_user_cache(tmp_path, monkeypatch):
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    kernel._cache_dir_fallback(blocker / "site-packages" / "claddaemon" / "study")  # __pycache__ cannot be made
+    import os
+
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "xdg" / "claddaemon" / "numba")
+    assert (tmp_path / "xdg" / "claddaemon" / "numba").is_dir()
+
+
+def test_the_kernel_cache_is_written_where_numba_cache_dir_says(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    code = ("from claddaemon.model import NOMINAL; from claddaemon.control.design import PAPER_DESIGNS;"
+            "from claddaemon.scenario import PAPER; from claddaemon.session import Timing;"
+            "from claddaemon.study.engine import Lane, run_lanes; from claddaemon.study import kernel;"
+            "run_lanes([Lane(NOMINAL, PAPER_DESIGNS[0], 1e-6)], PAPER.replace(duration_min=8.0), Timing(), engine='numba');"
+            "print(kernel.compile_report())")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "nc"))
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
+    assert first.returncode == 0, first.stderr
+    assert "pid_kernel" in first.stdout and str(tmp_path / "nc") in first.stdout
+    assert any(p.suffix == ".nbi" for p in (tmp_path / "nc").rglob("*"))
+    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
+    assert "pid_kernel" in second.stdout and "(cache)" in second.stdout, second.stdout
