@@ -10,8 +10,8 @@ Targets, each on every input:
   * stream: the bytes, cut into fuzz-chosen chunks, through StreamDecoder -> only Packet /
     StreamError events, every byte in exactly one event, nothing pending after flush, the same
     packets as one-shot decoding;
-  * whole: decode_packet / decode_data / decode_processed_vars / decode_request /
-    decode_message raise nothing but CodecError;
+  * whole: decode_packet / decode_data / decode_processed_vars / decode_processed_spectra /
+    decode_message raise nothing but CodecError; a decoded 0x34 body re-encodes to itself;
   * recover: a valid packet built from fuzz bytes, put after fuzz garbage, is recovered, or a
     checksum-valid candidate from the garbage overlaps it (counted as "ambiguous", the one
     case no decoder without byte stuffing can tell apart).
@@ -43,7 +43,7 @@ def _load(instrument: bool):
 
         import claddaemon.devices  # noqa: F401 - not instrumented
 
-        with atheris.instrument_imports(include=["adapters.bisvista"]):
+        with atheris.instrument_imports(include=["adapters.bisvista.codec"]):
             from adapters import bisvista
     else:
         from adapters import bisvista
@@ -89,12 +89,19 @@ def check_stream(data: bytes) -> None:
 
 
 def check_whole(data: bytes) -> None:
-    for fn in (bv.decode_packet, bv.decode_data, bv.decode_processed_vars, bv.decode_request):
+    for fn in (bv.decode_packet, bv.decode_data, bv.decode_processed_vars, bv.decode_processed_spectra):
         with contextlib.suppress(bv.CodecError):  # a clean rejection is a pass; anything else is a finding
             fn(data)
+    ids = (bv.MSG_PROCESSED, bv.MSG_PROCESSED_SPECTRA, bv.MSG_REQUEST_PROCESSED, bv.MSG_STOP_PROCESSED,
+           bv.MSG_REQUEST_RAW_EEG, bv.MSG_STOP_RAW_EEG, bv.MSG_RAW_EEG)
     with contextlib.suppress(bv.CodecError):
         if len(data) >= 4:
-            bv.decode_message(bv.DataMessage(4, data[0] | 0x30 if data[1] & 1 else data[0], 0, data[4:]))
+            bv.decode_message(bv.DataMessage(4, ids[data[0] % len(ids)] if data[1] & 1 else data[0], 0, data[4:]))
+    # a body of exactly 120 / 156 bytes always decodes, and re-encodes to the same bytes
+    for n in (bv.PV_BODY_SIZE, bv.PV_EXTRA_BODY_SIZE):
+        body = bytes(data[:n]).ljust(n, b"\0")
+        if bv.encode_processed_vars(bv.decode_processed_vars(body)) != body:
+            raise AssertionError(f"{n}-byte 0x34 body does not round-trip")
 
 
 def check_recover(data: bytes) -> None:
@@ -104,8 +111,8 @@ def check_recover(data: bytes) -> None:
     garbage, material = data[1:split + 1], data[split + 1:]
     kind = data[1] % 4 if len(data) > 1 else 0
     if kind == 0 and len(material) >= 20:
-        pv = bv.decode_processed_vars(bv.PV_EXT.pack(material[0] & 1, 0)
-                                      + bytes(material[8:28]).ljust(20, b"\0"))
+        n = bv.PV_EXTRA_BODY_SIZE if material[0] & 1 else bv.PV_BODY_SIZE
+        pv = bv.decode_processed_vars(bytes(material[1:n + 1]).ljust(n, b"\0"))
         frame = bv.build_data_packet(data[2], data[3], pv)
     elif kind == 1:
         frame = bv.encode_ack(int.from_bytes(material[:2].ljust(2, b"\0"), "little"))
@@ -163,11 +170,13 @@ def _structured(rng: random.Random) -> bytes:
         r = rng.random()
         if r < 0.3:
             parts.append(bv.build_data_packet(rng.randrange(65536), rng.randrange(65536),
-                                              bv.vars_from_marker(rng.random(), 100 * rng.random())))
+                                              bv.vars_from_marker(rng.random(), 100 * rng.random(),
+                                                                  extra=rng.random() < 0.3)))
         elif r < 0.45:
             parts.append(bv.encode_ack(rng.randrange(65536)))
         elif r < 0.6:
-            parts.append(bv.SYNC + bytes(rng.choice((b"\0\0(\0\x01\0", b"\0\0\0\0\x02\0", b"\x01\0\x0c\0\x01\0"))))
+            parts.append(bv.SYNC + bytes(rng.choice((b"\0\0\x84\0\x01\0", b"\0\0\0\0\x02\0", b"\x01\0\x0c\0\x01\0",
+                                                     b"\0\0\xa8\0\x01\0"))))
         elif r < 0.75:
             p = bytearray(parts[-1] if parts else bv.encode_ack(1))
             if p:
@@ -189,7 +198,7 @@ def run_hypothesis(seconds: float, runs: int | None) -> None:
     from hypothesis import HealthCheck, given, settings
     from hypothesis import strategies as st
 
-    atoms = st.sampled_from([b"\xba\xab", b"\xba", b"\xab", b"\0", b"\x01\0", b"\x02\0", b"(\0",
+    atoms = st.sampled_from([b"\xba\xab", b"\xba", b"\xab", b"\0", b"\x01\0", b"\x02\0", b"\x84\0", b"x\0",
                              b"\x0c\0", b"\x1c\0", b"\x04\0\0\0", b"4\0\0\0", b"\xff"])
     data_st = st.one_of(st.binary(max_size=400), st.lists(atoms, max_size=120).map(b"".join),
                         st.randoms(use_true_random=False).map(_structured))

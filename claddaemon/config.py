@@ -62,6 +62,7 @@ class TransportCfg:
     monitor_port: str = ""
     monitor_baud: int = 57600
     marker: str = "bsr"  # bsr | bis
+    monitor_channel: str = "combined"  # BIS Vista trend block: combined (channels 1+2) | ch1 | ch2
     wait_s: float = 10.0  # how long to wait for devices at start
 
 
@@ -108,6 +109,7 @@ CHOICES = {
     ("pump", "on_exit"): ("stop", "hold"),
     ("transport", "kind"): ("embedded", "zenoh", "serial"),
     ("transport", "marker"): ("bsr", "bis"),
+    ("transport", "monitor_channel"): ("combined", "ch1", "ch2"),
     ("output", "rerun"): ("off", "spawn", "connect", "save"),
 }
 POSITIVE = {("session", "duration_min"), ("session", "Tu_s"), ("session", "u_max_mg_kg_min"),

@@ -9,8 +9,9 @@ What the loop gets:
 
 * :class:`SerialPump` - an NE1000Pump (safe mode, SAF 10 s, driver-owned keep-alive);
 * :class:`SerialMonitor` - a BISVistaMonitor (marker from [transport] marker:
-  y = BSR/100 or 1 - BIS/100); in sim the sample time is the session time our
-  emulator puts in its extension field, for real devices the daemon's clock;
+  y = BSR/100 or 1 - BIS/100, read from the [transport] monitor_channel trend block); in
+  sim the sample time is the bed's time of that sample (the emulator's sample_time side
+  channel: a Vista sends no time stamp), for real devices the daemon's clock;
 * the SerialBed's clock (sim) or None (real devices).
 
 The two wrappers add link supervision: each tick they compare the driver's link
@@ -44,7 +45,7 @@ log = logging.getLogger("claddaemon.serial")
 SAFE_MODE_S = 10
 #: extra attempts per pump exchange after a time-out / corrupt reply / ?COM
 PUMP_RETRIES = 2
-#: periods (s) the Vista can stream processed variables at
+#: request periods (s): the public reader's choices (the request itself has no period field)
 VISTA_PERIODS_S = (1, 5, 60, 300)
 #: wall s between device open attempts while waiting [transport] wait_s
 OPEN_RETRY_S = 0.5
@@ -222,8 +223,8 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
             hook(sb)
         pump_port, monitor_port = sb.pump_port, sb.monitor_port
         pump_time: Callable[[], float] = lambda: bed.t  # noqa: E731
-        mon_time: Callable[[], float] = lambda: bed.t  # noqa: E731 - fallback when t_ms is absent
-        device_time = True
+        mon_time: Callable[[], float] = lambda: bed.t  # noqa: E731 - fallback for an unknown seq
+        sample_time = sb.monitor_emu.sample_time  # the simulated sample's own time (no wire field)
         sim_clock = sb.clock
     else:
         if not tr.pump_port or not tr.monitor_port:
@@ -236,12 +237,12 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
         if clock is None:
             raise ConfigError("transport 'serial' with real devices needs the daemon clock")
         pump_time = mon_time = SessionTime(clock)
-        device_time = False
+        sample_time = None
     pump_drv = NE1000Pump(pump_port, tr.pump_baud, tr.pump_address, concentration_mg_ml=conc,
                           syringe_diameter_mm=tr.syringe_diameter_mm, safe_mode_s=SAFE_MODE_S,
                           timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time)
-    mon_drv = BISVistaMonitor(monitor_port, tr.monitor_baud, tr.marker, period, now_min=mon_time,
-                              use_device_time=device_time, open_timeout_s=min(2.0, tr.wait_s))
+    mon_drv = BISVistaMonitor(monitor_port, tr.monitor_baud, tr.marker, period, channel=tr.monitor_channel,
+                              now_min=mon_time, sample_time=sample_time, open_timeout_s=min(2.0, tr.wait_s))
     pump, monitor = SerialPump(pump_drv, events), SerialMonitor(mon_drv, events)
     try:
         await _open_with_retry(pump_drv, f"NE-1000 pump on {pump_port}", tr.wait_s)

@@ -1,11 +1,18 @@
-"""A BIS Vista emulator speaking our "Vista Binary" definition on a pseudo-terminal.
+"""A BIS Vista emulator speaking "Vista Binary" (the public layout) on a pseudo-terminal.
 
 The simulated patient behind it decides what is sent and when: the primary API is
 ``publish(y, quality, t_min)``, called by the simulated monitor every T_y of simulated time;
-the emulator maps y back to BSR (or BIS) with the same marker convention as the driver and
-sends a 0x34 packet if the host has requested processed variables (0x73) and not stopped
-them (0x74).  Alternatively ``sample_fn() -> (y, quality_pct[, t_min])`` is polled at the
-requested period (times ``period_scale``) in wall time.
+the emulator maps y back to BSR (or BIS) with the same marker convention as the driver, in
+all three trend blocks of a 120-byte (or, with ``extra_vars``, 156-byte) 0x34 body, and
+sends it if the host has requested processed variables (0x73) and not stopped them (0x74).
+Alternatively ``sample_fn() -> (y, quality_pct)`` is polled every ``period_s`` (times
+``period_scale``) in wall time.
+
+Whether a real Vista streams after one request or answers each request once is not known
+(docs/protocols_bisvista.md); ``streams=True`` (default) streams after a request,
+``streams=False`` answers every request with one message carrying the latest sample.  A real
+Vista's messages carry no time stamp; ``sample_time(seq)`` gives the simulation the session
+time each published sample was taken at (a side channel, not on the wire).
 
 The port is a stable symlink (``port``) re-pointed at each new pty: ``vanish()`` closes the
 pty and removes the link (the driver's reads fail with SerialException, its re-opens fail),
@@ -37,22 +44,26 @@ from adapters import bisvista as bv
 FAULTS = ("dropout", "invalid", "bad_checksum", "bit_error", "truncate", "garbage",
           "false_header", "long_false_header", "false_split")
 
+#: how many (seq -> t_min) entries sample_time() remembers
+TIME_MEMORY = 4096
+
 
 class BISVistaEmulator:
     """Emulated BIS Vista on a pty.
 
-    marker: "bsr" or "bis" (how y maps to the packet, as in the driver); link_path: the stable
-    port path (default: a symlink in a fresh temp dir); sample_fn: optional polled source;
-    period_scale: wall seconds per requested second in sample_fn mode; send_timestamps: put
-    t_min into our t_ms extension; ack_requests: ACK valid host data packets (NAK bad ones);
-    retransmit_on_nak: resend a sample packet (clean copy) when the host NAKs it; seed: RNG
-    seed of the protocol faults.
+    marker: "bsr" or "bis" (how y maps to the trend blocks, as in the driver); link_path: the
+    stable port path (default: a symlink in a fresh temp dir); sample_fn: optional polled
+    source; period_s: its polling period (s of monitor time); period_scale: wall seconds per
+    monitor second; streams: stream after one request (True) or answer each request once;
+    ack_requests: ACK valid host data packets and NAK bad ones (whether a Vista does is not
+    known; the driver needs neither); extra_vars: 156-byte bodies; seed: RNG seed of the
+    protocol faults.
     """
 
     def __init__(self, marker: str = "bsr", link_path: str | None = None, *,
-                 sample_fn: Callable[[], tuple] | None = None, period_scale: float = 1.0,
-                 send_timestamps: bool = True, ack_requests: bool = True,
-                 retransmit_on_nak: bool = False, seed: int = 0):
+                 sample_fn: Callable[[], tuple] | None = None, period_s: float = 1.0,
+                 period_scale: float = 1.0, streams: bool = True, ack_requests: bool = True,
+                 extra_vars: bool = False, seed: int = 0):
         if marker not in bv.MARKERS:
             raise ValueError(f"marker {marker!r} not one of {bv.MARKERS}")
         self.marker = marker
@@ -62,10 +73,11 @@ class BISVistaEmulator:
             link_path = os.path.join(self._tmpdir, "bisvista")
         self.port = link_path
         self.sample_fn = sample_fn
+        self.period_s = period_s
         self.period_scale = period_scale
-        self.send_timestamps = send_timestamps
+        self.streams = streams
         self.ack_requests = ack_requests
-        self.retransmit_on_nak = retransmit_on_nak
+        self.extra_vars = extra_vars
         self._rng = random.Random(seed)
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -77,13 +89,12 @@ class BISVistaEmulator:
         self.delay_s = 0.0
         self.silent = False
         self.streaming = False
-        self.request_arg = 0
-        self.period_s: int | None = None
+        self.spectra = False  # the last request asked for 0x35
         self._seq = 0
         self._link_seq = 0
         self._last_sent: tuple[float, float] | None = None
-        self._latest: tuple[int, float, float, float | None] | None = None
-        self._sent_clean: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self._latest: tuple[int, float, float] | None = None
+        self._times: collections.OrderedDict[int, float] = collections.OrderedDict()
         self._next_tick: float | None = None
         self._master: int | None = None
         self._slave: int | None = None
@@ -93,10 +104,11 @@ class BISVistaEmulator:
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self._dec = bv.StreamDecoder()
+        self.requests: list[bytes] = []  #: raw bytes of every valid host data packet received
         self.stats: dict[str, int] = dict.fromkeys(
             ("packets_tx", "samples_tx", "published", "unrequested", "dropped", "silenced",
-             "faults", "requests_rx", "stops_rx", "acks_rx", "naks_rx", "bad_rx",
-             "retransmits", "tx_overflow", "vanish", "reappear"), 0)
+             "faults", "requests_rx", "stops_rx", "raw_eeg_rx", "acks_rx", "naks_rx", "bad_rx",
+             "tx_overflow", "vanish", "reappear"), 0)
 
     # -- lifecycle
 
@@ -137,7 +149,8 @@ class BISVistaEmulator:
 
     def publish(self, y: float, quality: float = 100.0, t_min: float | None = None,
                 seq: int | None = None) -> int:
-        """Offer one sample: y marker (dimensionless), quality (%), t_min session time (min).
+        """Offer one sample: y marker (dimensionless), quality (%), t_min session time (min,
+        kept for sample_time(), not sent).
 
         Returns its sequence number (ours, counting every published sample from 0, or `seq`
         if given); it is sent (low 16 bits on the wire) only while the host streams.
@@ -147,13 +160,19 @@ class BISVistaEmulator:
                 seq = self._seq
             self._seq = seq + 1
             self.stats["published"] += 1
-            self._latest = (seq, y, quality, t_min)
+            self._remember(seq, t_min)
+            self._latest = (seq, y, quality)
             if self.streaming:
-                self._out.append((time.monotonic() + self.delay_s, "sample", (seq, y, quality, t_min)))
+                self._out.append((time.monotonic() + self.delay_s, "sample", self._latest))
             else:
                 self.stats["unrequested"] += 1
         self._wake()
         return seq
+
+    def sample_time(self, seq: int) -> float | None:
+        """The t_min given with the sample numbered `seq` (None if unknown): the simulation's
+        side channel for sample times."""
+        return self._times.get(seq)
 
     @property
     def next_seq(self) -> int:
@@ -175,16 +194,15 @@ class BISVistaEmulator:
     def inject(self, fault: str, n: int = 1) -> None:
         """Apply `fault` to the next n sample packets.
 
-        Marker faults: "dropout" (not sent; its seq is used up), "invalid" (marker field carries
+        Marker faults: "dropout" (not sent; its seq is used up), "invalid" (marker fields carry
         the sentinel -32768).  Protocol faults: "bad_checksum" (checksum + 1), "bit_error" (one
         random bit flipped after the 8-byte header), "truncate" (only the first 2..len-1
         bytes sent), "garbage" (1-40 random bytes before it), "false_header" (a plausible fake
         header, type 1 with consistent inner length, claiming 40 payload bytes but only 20
         bytes long, before it: overlaps the real packet), "long_false_header" (the same but
         claiming 1000 payload bytes: the host waits for them until it gives the candidate up),
-        "false_split" (our extension header
-        inside the payload is overwritten with `BA AB` + a plausible L1 header; the packet
-        stays valid, without timestamp).
+        "false_split" (the impedance and settings words of the body carry `BA AB` + a
+        plausible L1 and data header; the packet stays valid).
         """
         if fault not in FAULTS:
             raise ValueError(f"fault {fault!r} not one of {FAULTS}")
@@ -192,7 +210,7 @@ class BISVistaEmulator:
             self._faults[fault] += n
 
     def set_frozen(self, on: bool) -> None:
-        """Frozen value: keep sending the last sent y and quality (seq and time advance)."""
+        """Frozen value: keep sending the last sent y and quality (seq advances)."""
         self.frozen = on
 
     def set_low_sqi(self, quality_pct: float | None) -> None:
@@ -268,6 +286,12 @@ class BISVistaEmulator:
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(self._wake_w, b"x")
 
+    def _remember(self, seq: int, t_min: float | None) -> None:
+        if t_min is not None:
+            self._times[seq] = float(t_min)
+            while len(self._times) > TIME_MEMORY:
+                self._times.popitem(last=False)
+
     # -- internals: I/O thread
 
     def _run(self) -> None:
@@ -318,17 +342,13 @@ class BISVistaEmulator:
             else:
                 self.stats["bad_rx"] += 1
 
+    def _ack(self, seq: int) -> None:
+        if self.ack_requests:
+            self._queue_raw(bv.encode_ack(seq))
+
     def _on_packet(self, pkt: bv.Packet) -> None:
-        if pkt.ptype == bv.TYPE_ACK:
-            self.stats["acks_rx"] += 1
-            return
-        if pkt.ptype == bv.TYPE_NAK:
-            self.stats["naks_rx"] += 1
-            clean = self._sent_clean.get(pkt.seq)
-            if self.retransmit_on_nak and clean is not None:
-                self.stats["retransmits"] += 1
-                del self._sent_clean[pkt.seq]
-                self._queue_raw(clean)
+        if pkt.ptype in (bv.TYPE_ACK, bv.TYPE_NAK):
+            self.stats["acks_rx" if pkt.ptype == bv.TYPE_ACK else "naks_rx"] += 1
             return
         try:
             _, msg = bv.parse_data_packet(pkt)
@@ -337,21 +357,18 @@ class BISVistaEmulator:
             if self.ack_requests:
                 self._queue_raw(bv.encode_nak(pkt.seq))
             return
+        self.requests.append(bv.encode_packet(pkt.seq, pkt.ptype, pkt.payload))
         if isinstance(msg, bv.RequestProcessed):
             self.stats["requests_rx"] += 1
-            self.request_arg = msg.arg
-            self.period_s = 1 if msg.period_s is None else msg.period_s
-            if self.ack_requests:
-                self._queue_raw(bv.encode_ack(pkt.seq))
-            if self.period_s == bv.PERIOD_ONCE:
-                self.streaming = False
-                self._next_tick = None
+            self.spectra = msg.spectra
+            self._ack(pkt.seq)
+            if not self.streams:
                 if self.sample_fn is not None:
                     self._queue_polled()
                 elif self._latest is not None:
                     with self._lock:
                         self._out.append((time.monotonic() + self.delay_s, "sample", self._latest))
-            else:
+            elif not self.streaming:
                 self.streaming = True
                 if self.sample_fn is not None:
                     self._next_tick = time.monotonic()
@@ -359,8 +376,10 @@ class BISVistaEmulator:
             self.stats["stops_rx"] += 1
             self.streaming = False
             self._next_tick = None
-            if self.ack_requests:
-                self._queue_raw(bv.encode_ack(pkt.seq))
+            self._ack(pkt.seq)
+        elif isinstance(msg, (bv.RequestRawEEG, bv.StopRawEEG)):
+            self.stats["raw_eeg_rx"] += 1  # raw EEG is not emulated
+            self._ack(pkt.seq)
         else:
             self.stats["bad_rx"] += 1
             if self.ack_requests:
@@ -373,12 +392,11 @@ class BISVistaEmulator:
     def _queue_polled(self) -> None:
         r = tuple(self.sample_fn())
         y, q = float(r[0]), float(r[1])
-        t = r[2] if len(r) > 2 else None
         with self._lock:
             seq = self._seq
             self._seq += 1
-            self._latest = (seq, y, q, t)
-            self._out.append((time.monotonic() + self.delay_s, "sample", (seq, y, q, t)))
+            self._latest = (seq, y, q)
+            self._out.append((time.monotonic() + self.delay_s, "sample", self._latest))
 
     def _tick(self) -> None:
         if self._next_tick is None or not self.streaming or self.sample_fn is None:
@@ -386,7 +404,7 @@ class BISVistaEmulator:
         now = time.monotonic()
         if now >= self._next_tick:
             self._queue_polled()
-            step = max(self.period_s or 1, 1) * self.period_scale
+            step = self.period_s * self.period_scale
             self._next_tick += step
             if self._next_tick < now:  # overrun: skip to the next deadline
                 self._next_tick = now + step
@@ -413,7 +431,22 @@ class BISVistaEmulator:
                 return True
         return False
 
-    def _send_sample(self, seq: int, y: float, quality: float, t_min: float | None) -> None:
+    def _message(self, y: float, quality: float):
+        pv = bv.vars_from_marker(y, quality, self.marker, extra=self.extra_vars)
+        if self._take("false_split"):
+            # body bytes 24-47 (impedances, settings) = BA AB + an L1 header claiming 40
+            # bytes + a data header with a consistent inner length (28): a false split
+            word = bv.SYNC + struct.pack("<HHH", self._rng.randrange(65536), 40, bv.TYPE_DATA)
+            word += bv.DATA_HEADER.pack(bv.ROUTING_ID, bv.MSG_PROCESSED, 0, 28) + b"\0" * 4
+            i1, i2, *settings = struct.unpack("<IIIIII", word)
+            pv = bv.ProcessedVariables(pv.dsc, ((i1 & 0xFFFF, i1 >> 16), (i2 & 0xFFFF, i2 >> 16)),
+                                       tuple(settings), pv.trends, pv.extra)
+        if self.spectra:
+            power = tuple(max(0, 4000 - 60 * k) for k in range(bv.SPECTRUM_BINS))
+            return bv.ProcessedWithSpectra(pv, bv.Spectra(2, bv.SPECTRUM_BINS, power, power))
+        return pv
+
+    def _send_sample(self, seq: int, y: float, quality: float) -> None:
         if self._take("dropout"):
             self.stats["dropped"] += 1
             return
@@ -424,24 +457,13 @@ class BISVistaEmulator:
             y = math.nan
         if self.low_sqi is not None:
             quality = self.low_sqi
-        pv = bv.vars_from_marker(y, quality, self.marker, t_min if self.send_timestamps else None)
         link_seq = self._link_seq
         self._link_seq = (self._link_seq + 1) & 0xFFFF
-        pkt = bv.build_data_packet(link_seq, seq & 0xFFFF, pv)
-        if self._take("false_split"):
-            payload = bytearray(pkt[bv.L1_HEADER_SIZE:-2])
-            # ext flags = BA AB <u16>, t_ms = <u16 len 40> <u16 type 1>: bit 0 of 0xBA is 0,
-            # so the packet carries no timestamp and stays valid; the planted header also
-            # passes the inner-length check (reserved word = 28)
-            payload[12:20] = bv.SYNC + struct.pack("<HHH", self._rng.randrange(65536), 40, bv.TYPE_DATA)
-            payload[30:32] = struct.pack("<H", 28)  # reserved word = a consistent inner length
-            pkt = bv.encode_packet(link_seq, bv.TYPE_DATA, bytes(payload))
-        clean = pkt
-        wire = bytearray(pkt)
+        wire = bytearray(bv.build_data_packet(link_seq, seq & 0xFFFF, self._message(y, quality)))
         if self._take("bad_checksum"):
             wire[-2] = (wire[-2] + 1) & 0xFF
         if self._take("bit_error"):
-            i = self._rng.randrange(bv.L1_HEADER_SIZE, len(wire))
+            i = self._rng.randrange(bv.HEADER_SIZE, len(wire))
             wire[i] ^= 1 << self._rng.randrange(8)
         if self._take("truncate"):
             wire = wire[:self._rng.randrange(2, len(wire))]
@@ -449,14 +471,11 @@ class BISVistaEmulator:
         if self._take("garbage"):
             prefix += bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(1, 41)))
         if self._take("false_header"):
-            prefix += (struct.pack("<2sHHH", bv.SYNC, self._rng.randrange(65536), 40, bv.TYPE_DATA)
+            prefix += (bv.SYNC + bv.L1.pack(self._rng.randrange(65536), 40, bv.TYPE_DATA)
                        + bv.DATA_HEADER.pack(bv.ROUTING_ID, bv.MSG_PROCESSED, seq & 0xFFFF, 28))
         if self._take("long_false_header"):
-            prefix += (struct.pack("<2sHHH", bv.SYNC, self._rng.randrange(65536), 1000, bv.TYPE_DATA)
+            prefix += (bv.SYNC + bv.L1.pack(self._rng.randrange(65536), 1000, bv.TYPE_DATA)
                        + bv.DATA_HEADER.pack(bv.ROUTING_ID, bv.MSG_PROCESSED, seq & 0xFFFF, 988))
-        self._sent_clean[link_seq] = clean
-        while len(self._sent_clean) > 32:
-            self._sent_clean.popitem(last=False)
         self._write(prefix + bytes(wire))
         self.stats["samples_tx"] += 1
 

@@ -66,7 +66,7 @@ class SerialBed:
         self._lock = threading.RLock()  # bed state: loop thread (advance) vs emulator thread (rate)
         self.pump_emu = NE1000Emulator(pump_address, now_min=lambda: self.bed.t, on_rate=self._on_rate,
                                        safe_clock_s=time.monotonic, seed=seed)
-        self.monitor_emu = BISVistaEmulator(marker, seed=seed, retransmit_on_nak=True)
+        self.monitor_emu = BISVistaEmulator(marker, seed=seed)
         self.clock = SerialBedClock(self)
         self.pump_driver = None
         self.monitor_driver = None
@@ -265,13 +265,13 @@ def wire_marker(sample: MarkerSample, marker: str = "bsr") -> MarkerSample:
     """The sample as the BIS Vista driver decodes it after our emulator encoded it.
 
     y is clipped to [0, 1] and rounded to 0.001 (BSR or BIS in 0.1 units); quality to
-    0.1 %; NaN or a non-"ok" status -> the invalid sentinel -> NaN, status "invalid".
+    0.1 %; NaN or a non-"ok" status -> the invalid sentinel -> NaN, status "invalid".  t is
+    kept (the sample's time reaches the driver through the emulator's sample_time()).
     """
     y = sample.value if (sample.status == "ok" and math.isfinite(sample.value)) else math.nan
-    pv = bv.vars_from_marker(y, sample.quality, marker, sample.t)
-    value, status = bv.marker_from_vars(pv, marker)
-    return dataclasses.replace(sample, value=value, status=status, quality=bv.quality_from_vars(pv),
-                               t=pv.t_min)
+    tr = bv.vars_from_marker(y, sample.quality, marker).trend("combined")
+    value, status = bv.marker_from_trend(tr, marker)
+    return dataclasses.replace(sample, value=value, status=status, quality=bv.quality_from_trend(tr))
 
 
 def wire_rate(rate_mg_min: float, concentration_mg_ml: float = 10.0) -> float:

@@ -252,8 +252,8 @@ def test_real_device_path_drives_ports_opened_by_name():
     pump = NE1000Emulator(safe_clock_s=None).start()
     n = iter(range(10**6))
     speed = 60  # 5 s ticks every 83 ms wall (robust on a loaded machine); the monitor streams every 5 s of session time too
-    mon = BISVistaEmulator(sample_fn=lambda: (0.45 + 0.002 * (next(n) % 7), 100.0), period_scale=1 / speed,
-                           send_timestamps=False)
+    mon = BISVistaEmulator(sample_fn=lambda: (0.45 + 0.002 * (next(n) % 7), 100.0), period_s=5.0,
+                           period_scale=1 / speed)
     mon.start()
     try:
         cfg = _cfg(pump_port=pump.port, monitor_port=mon.port, speed=str(speed), duration=6.0, controller="pid")
