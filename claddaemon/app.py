@@ -100,12 +100,18 @@ def build_safety(cfg: Config, timing, u_max: float, model):
     return SafetySupervisor(sc, u_max, lambda y: float(model.u_for_y(y))), MarkerValidator(sc)
 
 
+STATUS_HEADER = ("# status every {every} tick(s): t = session time; y = marker (0-1; n/a = no valid sample); "
+                 "sp = set point; u_c = the controller's requested rate; u = the rate the pump was commanded "
+                 "after the safety supervisor (mg/min); mode = supervisor mode; ALARMS = active alarm kinds")
+
+
 class StatusLine:
-    """Compact per-tick status line on stdout."""
+    """Compact per-tick status line on stdout, after a header saying what its columns are."""
 
     def __init__(self, every: int, stream=sys.stdout):
         self.every = max(1, every)
         self.stream = stream
+        self._header = False
 
     def __call__(self, k, t, y, y_sp, u_c, u, mode, alarms=()):
         alarms = tuple(alarms)
@@ -113,6 +119,9 @@ class StatusLine:
         self._last_alarms = alarms
         if k % self.every and not changed:
             return
+        if not self._header:
+            self.stream.write(STATUS_HEADER.format(every=self.every) + "\n")
+            self._header = True
         ys = f"{y:6.3f}" if math.isfinite(y) else "   n/a"
         ucs = f"{u_c:7.2f}" if math.isfinite(u_c) else "    n/a"
         al = f"  ALARMS: {', '.join(alarms)}" if alarms else ""
@@ -156,8 +165,10 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
                 resume = None
             if resume is not None:
                 out = cfg.output
+                asked = cfg.to_dict()
                 cfg = config_from_dict(resume.config)
                 cfg.output = out
+                overridden = resume_overrides(asked, cfg.to_dict())
         patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
         speed = parse_speed(cfg.session.speed)
         clock = Clock(speed)
@@ -194,6 +205,11 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             loop_.event(resume.last_tick["t_min"], "WARN", "resumed",
                         f"session {resume.id} resumed at tick {start_k} (mode {sup.mode}, dose so far "
                         f"{sup.dose_total:.1f} mg, rate {loop_.u_applied:.3f} mg/min)")
+            if overridden:
+                msg = (f"session {resume.id} resumes with its recorded configuration; ignored from this "
+                       f"command line / --config: {'; '.join(overridden)}")
+                print(f"claddaemon: {msg}", file=sys.stderr)
+                loop_.event(resume.last_tick["t_min"], "WARN", "resume_overrides", msg, {"ignored": overridden})
         if cfg.transport.ctl_listen:  # operator commands (claddaemon ctl) over zenoh
             from .ctl_server import open_ctl_server
 
@@ -213,7 +229,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             current_loop.remove(loop_)
         if res.stopped_by != "completed":
             code = EXIT_INTERRUPTED
-        m = res.metrics()
+        m = {k: (v if math.isfinite(v) else None) for k, v in res.metrics().items()}  # JSON null, not NaN
         summary = {
             "controller": design.kind, "design": design.label, "patient": patient.id, "seed": cfg.session.seed,
             "ticks": res.ticks, "overruns": res.overruns, "sim_minutes": res.k_end * timing.Tu,
@@ -222,11 +238,50 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             "speed": cfg.session.speed, "transport": cfg.transport.kind, "resumed": resume is not None,
             "dose_mg": sup.dose_total,
         }
+        if m["inacc"] is None:
+            summary["metrics_note"] = _no_metrics_reason(res, plan)
         if record is not None:
             record.end_session(summary, status="completed" if code == EXIT_OK else "aborted")
     if cfg.output.summary_json:
         Path(cfg.output.summary_json).write_text(json.dumps(summary, indent=2, default=float))
     return code, summary
+
+
+def resume_overrides(asked: dict, recorded: dict) -> list[str]:
+    """Settings (other than [output]) where the configuration asked for differs from the recorded
+    one a resumed session keeps: ["session.speed = '1' (recorded '60')", ...]."""
+    out = []
+    for sec, table in asked.items():
+        if sec == "output":
+            continue
+        for key, v in (table or {}).items():
+            r = (recorded.get(sec) or {}).get(key)
+            if v != r:
+                out.append(f"{sec}.{key} = {v!r} (recorded {r!r})")
+    return out
+
+
+def _no_metrics_reason(res, plan) -> str:
+    """Why a session has no inaccuracy/bias: it needs >= 2 closed-loop ticks with a valid marker."""
+    t_end = res.k_end * plan.timing.Tu
+    induction = plan.scenario.induction_min
+    if not any(res.closed):
+        return (f"the session stopped ({res.stopped_by}) at t = {t_end:.2f} min, before the loop closed "
+                f"(open-loop induction lasts {induction:g} min): no closed-loop metrics")
+    return "fewer than 2 closed-loop ticks with a valid marker: no closed-loop metrics"
+
+
+def summary_line(summary: dict) -> str:
+    """The one-line session summary printed at the end (also with -q)."""
+    head = (f"session {summary['design']} patient {summary['patient']}: {summary['ticks']} ticks, "
+            f"{summary['sim_minutes']:.1f} min in {summary['wall_s']:.2f} s wall; ")
+    if summary.get("inacc") is None:
+        perf = summary.get("metrics_note", "no closed-loop metrics")
+    else:
+        perf = (f"inacc {summary['inacc']:.2f} %, bias {summary['bias']:.2f} %, "
+                f"u_avg {summary['uavg']:.3f} mg/min")
+    return (head + perf + f", dose {summary['dose_mg']:.1f} mg, overruns {summary['overruns']}, "
+            f"alarms {len(summary['alarms'])}, stopped by {summary['stopped_by']}")
 
 
 def _restored_supervisor(cfg, timing, u_max, model, info, history):
@@ -301,9 +356,5 @@ def main_run(cfg: Config, sim: bool, quiet: bool = False) -> int:
     except DeviceError as e:
         print(f"claddaemon: device error: {e}", file=sys.stderr)
         return EXIT_DEVICE
-    if not quiet:
-        print(f"session {summary['design']} patient {summary['patient']}: {summary['ticks']} ticks, "
-              f"{summary['sim_minutes']:.1f} min in {summary['wall_s']:.2f} s wall; inacc {summary['inacc']:.2f} %, "
-              f"bias {summary['bias']:.2f} %, u_avg {summary['uavg']:.3f} mg/min, overruns {summary['overruns']}, "
-              f"alarms {len(summary['alarms'])}")
+    print(summary_line(summary))  # also with -q: -q silences the per-tick status lines only
     return code

@@ -59,7 +59,7 @@ def run_parser() -> argparse.ArgumentParser:
                         "(the daemon was killed), that session is resumed with its recorded configuration")
     p.add_argument("--summary-json", metavar="PATH", help="write the session summary as JSON")
     p.add_argument("--status-every", type=int, metavar="N", help="status line every N ticks")
-    p.add_argument("-q", "--quiet", action="store_true", help="no status lines")
+    p.add_argument("-q", "--quiet", action="store_true", help="no per-tick status lines (the final summary line stays)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -77,12 +77,18 @@ def config_from_args(a) -> "Config":
         ("output", "record"): a.record, ("output", "summary_json"): a.summary_json,
         ("output", "status_every"): a.status_every,
     }
+    if a.sim:  # with --sim both devices are simulated: a real port would be silently unused
+        for opt, v in (("--pump-port", a.pump_port), ("--monitor-port", a.monitor_port)):
+            if v is not None:
+                raise ConfigError(f"{opt} {v} names a real device, but --sim simulates the devices; "
+                                  f"drop --sim to use {v}, or drop {opt} to simulate")
     for (sec, key), v in sets.items():
         if v is not None:
             cfg.set(sec, key, v)
     if a.rerun:
         mode = a.rerun[0]
-        if mode not in ("off", "spawn", "connect", "save") or len(a.rerun) > 2:
+        if mode not in ("off", "spawn", "connect", "save") or len(a.rerun) > 2 or (
+                mode in ("off", "spawn") and len(a.rerun) > 1):
             raise ConfigError(f"--rerun {' '.join(a.rerun)}: use off | spawn | connect [URL] | save PATH")
         if mode == "save" and len(a.rerun) != 2:
             raise ConfigError("--rerun save needs a PATH.rrd")

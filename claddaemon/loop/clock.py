@@ -9,6 +9,7 @@ once and advances as fast as the devices answer (deterministic).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 
 
@@ -54,8 +55,9 @@ class Clock:
         """Event-loop time (s) at which session time t_min falls due."""
         return self._t0 + t_min * 60.0 / self.speed
 
-    async def sleep_until(self, t_min: float) -> float:
-        """Wait until session time t_min; return lateness in wall seconds (0 in lock-step)."""
+    async def sleep_until(self, t_min: float, wake: asyncio.Event | None = None) -> float:
+        """Wait until session time t_min, or until `wake` is set (a stop request: Ctrl-C,
+        SIGTERM, ctl); return lateness in wall seconds (0 in lock-step, < 0 if woken early)."""
         if self.lockstep:
             self._now_sim = max(self._now_sim, t_min)
             await asyncio.sleep(0)
@@ -64,5 +66,9 @@ class Clock:
         due = self.wall_of(t_min)
         delay = due - loop.time()
         if delay > 0:
-            await asyncio.sleep(delay)
+            if wake is None:
+                await asyncio.sleep(delay)
+            else:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(wake.wait(), delay)
         return loop.time() - due

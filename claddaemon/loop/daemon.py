@@ -223,7 +223,7 @@ class ControlLoop:
         plan = self.plan
         while k < plan.n_ticks and not self._stop.is_set():
             t_k = plan.t[k]
-            late = await self.clock.sleep_until(t_k)
+            late = await self.clock.sleep_until(t_k, self._stop)
             if self._stop.is_set():
                 break
             if not self.clock.lockstep and self._ticks_this_run > 0:  # the first tick always runs

@@ -34,7 +34,7 @@ import enum
 import math
 from typing import Any, Callable
 
-from .alarms import Alarm, AlarmKind, AlarmManager
+from .alarms import ALARM_SPECS, Alarm, AlarmKind, AlarmManager
 from .config import SafetyConfig
 from .events import (CommandEvent, ExitEvent, FeedforwardError, LimitEvent, ModeChange, RestoreEvent,
                      SupervisorEvent)
@@ -285,6 +285,8 @@ class SafetySupervisor:
             which = "all" if value is None else value
             if not isinstance(which, str):
                 return (False, f"ack_alarm needs an alarm kind or 'all', got {value!r}")
+            if which != "all" and which not in ALARM_SPECS:
+                return (False, f"unknown alarm kind {which!r}; known kinds: {', '.join(ALARM_SPECS)}, or 'all'")
             ev = self.alarms.acknowledge(which, t)
             if not ev:
                 why = "no unacknowledged alarm" if which == "all" else f"no unacknowledged alarm {which!r}"

@@ -1,0 +1,109 @@
+"""What a new user meets at the daemon's edges: stopping, odd outcomes, bad command lines, the docs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from claddaemon.record import SessionRecord
+
+DAEMON = [sys.executable, "-m", "claddaemon.cli"]
+
+
+def _start(args, **kw):
+    return subprocess.Popen(DAEMON + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, **kw)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_and_sigterm_stop_between_ticks_with_the_pump_stopped(tmp_path, sig):
+    """At --speed 1 (T_u = 5 s) the stop does not wait for the next tick."""
+    db = tmp_path / "r.db"
+    js = tmp_path / "s.json"
+    p = _start(["--sim", "--speed", "1", "--duration", "10", "--record", str(db), "--status-every", "1",
+                "--summary-json", str(js)])
+    try:
+        header = p.stdout.readline()
+        first = p.stdout.readline()
+        assert header.startswith("# status every 1 tick(s)") and "u_c = the controller's requested rate" in header
+        assert first.startswith("t=   0.00 min"), first + p.stderr.read()
+        time.sleep(0.3)
+        t_sig = time.time()
+        p.send_signal(sig)
+        out, err = p.communicate(timeout=20)
+        t_exit = time.time()
+    finally:
+        p.kill()
+    assert p.returncode == 4, err
+    with SessionRecord(str(db)) as rec:
+        [s] = rec.sessions()
+        stop = rec.events(s.id, kind="pump_stopped")
+    assert s.status == "aborted" and s.n_ticks == 1 and s.summary["stopped_by"] == signal.Signals(sig).name
+    assert len(stop) == 1
+    latency = stop[0]["wall_s"] - t_sig  # signal to pump stopped, measured ~5-20 ms (the next tick is 4.7 s away)
+    print(f"{signal.Signals(sig).name}: pump stopped {1000 * latency:.0f} ms after the signal, "
+          f"process exited after {1000 * (t_exit - t_sig):.0f} ms")
+    assert latency < 1.0
+
+    # stopped during the open-loop induction: a meaningful summary, and valid JSON (null, not NaN)
+    assert "nan" not in out and "before the loop closed (open-loop induction lasts 5 min)" in out
+    s = json.loads(js.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the summary JSON"))
+    assert s["inacc"] is None and s["bias"] is None and "before the loop closed" in s["metrics_note"]
+
+
+def _ticks(db):
+    try:
+        with SessionRecord(str(db), readonly=True) as r:
+            s = r.sessions()
+            return s[-1].n_ticks if s else 0
+    except Exception:
+        return 0
+
+
+def test_resuming_says_which_command_line_settings_the_recorded_configuration_overrides(tmp_path):
+    db = tmp_path / "r.db"
+    p = subprocess.Popen(DAEMON + ["--sim", "--speed", "max", "--duration", "60", "--controller", "ilqg",
+                                   "--record", str(db), "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while _ticks(db) < 50 and time.time() - t0 < 60 and p.poll() is None:
+        time.sleep(0.02)
+    assert p.poll() is None, "the session ended before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait(10)
+    r = subprocess.run(DAEMON + ["--sim", "--speed", "60", "--duration", "60", "--record", str(db), "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "resumes with its recorded configuration; ignored from this command line / --config: " in r.stderr
+    assert "session.speed = '60' (recorded 'max')" in r.stderr and "session.controller = 'pid' (recorded 'ilqg')" in r.stderr
+    assert "duration" not in r.stderr  # what agrees is not listed
+    # -q hides the status lines, not the final summary
+    assert r.stdout.startswith("session ilqg rho=1e+13 KI=10 patient nominal: ") and "inacc " in r.stdout
+    with SessionRecord(str(db), readonly=True) as rec:
+        [s] = rec.sessions()
+        assert [e["data"]["ignored"] for e in rec.events(s.id, kind="resume_overrides")] == [
+            ["session.controller = 'pid' (recorded 'ilqg')", "session.speed = '60' (recorded 'max')"]]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sim", "--pump-port", "/dev/ttyUSB0"], "--pump-port /dev/ttyUSB0 names a real device, but --sim simulates"),
+    (["--sim", "--monitor-port", "/dev/ttyUSB1"], "--monitor-port /dev/ttyUSB1 names a real device"),
+    (["--sim", "--rerun", "off", "extra"], "--rerun off extra: use off | spawn | connect [URL] | save PATH"),
+    (["--sim", "--rerun", "spawn", "x"], "--rerun spawn x: use off"),
+])
+def test_bad_command_lines_are_refused_before_anything_starts(args, message):
+    r = subprocess.run(DAEMON + args, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+
+
+def test_acknowledging_an_unknown_alarm_kind_says_so_and_lists_the_known_ones():
+    from claddaemon.safety import SafetyConfig, SafetySupervisor
+
+    s = SafetySupervisor(SafetyConfig(), 100.0, lambda y: 5.0)
+    ok, why = s.command(0.0, "ack_alarm", "nonsense")
+    assert not ok and why.startswith("unknown alarm kind 'nonsense'; known kinds: marker_invalid, fallback, ")
+    assert why.endswith(", or 'all'")
+    assert s.command(0.0, "ack_alarm", "fallback") == (False, "no unacknowledged alarm 'fallback'")
