@@ -667,17 +667,26 @@ class ZenohMarkerSource(MarkerSource):
     called from any thread, `wait_seq` from the asyncio loop.  A sample whose
     seq does not exceed the last one is dropped as stale (counted in
     `stale`), except after the monitor re-appeared (a restarted device
-    starts its seq again); a jump counts in `gaps`.
+    starts its seq again); a jump counts in `gaps`.  A jump of more than
+    `max_seq_jump` is refused (counted in `seq_jumps`) and does not move the
+    sequence on, so one forged sample with a huge seq cannot make the real
+    samples after it "stale"; `resync_run` consecutive refused samples in
+    sequence are taken as a real renumbering and accepted.
     """
 
     def __init__(self, session: zenoh.Session, bed: str, *, open_timeout_s: float | None = 10.0,
-                 history: int = 4096):
+                 history: int = 4096, max_seq_jump: int = 1000, resync_run: int = 3):
         self.keys = BedKeys(bed)
         self.session = session
         self.open_timeout_s = open_timeout_s
         self.stats = LinkStats()
         self.stale = 0
         self.gaps = 0
+        self.seq_jumps = 0
+        self.last_jump: str | None = None
+        self.max_seq_jump = int(max_seq_jump)
+        self.resync_run = int(resync_run)
+        self._jump_run: list[int] = []  # seqs of the current run of refused jumps
         self.peer = PeerWatcher(session, self.keys.alive("monitor"), on_appear=self._on_appear,
                                 on_vanish=self._on_vanish)
         self._lock = threading.Lock()
@@ -748,6 +757,20 @@ class ZenohMarkerSource(MarkerSource):
                         self.stale += 1
                         log.warning("%s: stale sample seq %d after %d dropped", self.keys.sample, s.seq, last.seq)
                         return
+                    if s.seq - last.seq > self.max_seq_jump:
+                        run = self._jump_run
+                        if run and s.seq != run[-1] + 1:
+                            run.clear()
+                        run.append(s.seq)
+                        if len(run) < self.resync_run:
+                            self.seq_jumps += 1
+                            self.last_jump = f"seq jumps {last.seq} -> {s.seq} (more than {self.max_seq_jump}): refused"
+                            if self.seq_jumps <= 20 or self.seq_jumps % 1000 == 0:
+                                log.error("%s: %s (%d so far)", self.keys.sample, self.last_jump, self.seq_jumps)
+                            return
+                        log.warning("%s: %d samples in sequence from seq %d: renumbered, accepted",
+                                    self.keys.sample, len(run), run[0])
+                    self._jump_run.clear()
                     if s.seq != last.seq + 1:
                         self.gaps += 1
                         log.warning("%s: seq gap %d -> %d", self.keys.sample, last.seq, s.seq)
@@ -786,6 +809,12 @@ class ZenohPump(Pump):
     DeviceDisconnected, device-reported alarm -> PumpAlarm, other device
     error -> DeviceError.  `last_status` follows acks and clad/<bed>/pump/status.
     Call `open()` first: it subscribes and waits for clad/<bed>/alive/pump.
+
+    Every status the device publishes is checked against what this side
+    commanded (the last acknowledged rate, or one in flight): a running pump
+    at any other rate (beyond `tolerance`, relative) was commanded by someone
+    else; it is counted in `uncommanded`, kept for `take_uncommanded()` and
+    reported to `on_uncommanded(status, reason)` (zenoh thread) at once.
     """
 
     def __init__(self, session: zenoh.Session, bed: str, timeout_s: float = 1.0, *,
@@ -803,6 +832,34 @@ class ZenohPump(Pump):
         self._req = _Requester(session, self.keys.pump_cmd, K_PUMP_CMD, K_PUMP_ACK, self.peer, self.stats,
                                f"pump of bed {bed!r}")
         self._sub = None
+        self.tolerance = 1e-3
+        self.uncommanded = 0  # statuses showing a rate this side did not command
+        self.on_uncommanded: Callable[[PumpStatus, str], Any] | None = None
+        self._expected: tuple[float, ...] | None = None  # rates legitimately possible now (None: nothing commanded)
+        self._pending_uncommanded: tuple[PumpStatus, str] | None = None
+        self._exp_lock = threading.Lock()
+
+    def take_uncommanded(self) -> tuple[PumpStatus, str] | None:
+        """The first uncommanded status seen since the last call (and why), or None."""
+        with self._exp_lock:
+            u, self._pending_uncommanded = self._pending_uncommanded, None
+        return u
+
+    def _check_commanded(self, st: PumpStatus, where: str) -> None:
+        with self._exp_lock:
+            exp = self._expected
+            if exp is None or not st.running or st.rate == 0:
+                return  # nothing commanded yet, or stopped (the safe state; read-backs handle the rest)
+            if any(abs(st.rate - r) <= self.tolerance * max(1.0, r) for r in exp):
+                return
+            why = (f"{where}: pump running at {st.rate!r} mg/min; commanded "
+                   f"{' or '.join(dict.fromkeys(f'{r:g}' for r in exp))} mg/min")
+            self.uncommanded += 1
+            if self._pending_uncommanded is None:
+                self._pending_uncommanded = (st, why)
+        log.error("%s: UNCOMMANDED RATE: %s", self.keys.pump_status, why)
+        if self.on_uncommanded is not None:
+            self.on_uncommanded(st, why)
 
     @property
     def rejected(self) -> int:
@@ -833,12 +890,26 @@ class ZenohPump(Pump):
         self.peer.close()
 
     async def _command(self, cmd: str, **fields) -> PumpStatus:
-        m = await self._req.request(self.timeout_s, cmd=cmd, **fields)
+        rate = fields.get("rate", 0.0) if cmd != "status" else None
+        if rate is not None:
+            with self._exp_lock:  # while in flight, the old and the new rate are both legitimate
+                self._expected = (float(rate),) + (self._expected or ())[:1]
+        try:
+            m = await self._req.request(self.timeout_s, cmd=cmd, **fields)
+        finally:
+            if rate is not None:
+                with self._exp_lock:
+                    self._expected = (float(rate),)
         try:
             st = status_from(m)
         except SchemaError as e:
             self.stats.reject(self.keys.pump_cmd + " (reply)", str(e))
             raise DeviceError(f"pump of bed {self.keys.bed!r}: malformed read-back: {e}") from None
+        if rate is not None and st.running:
+            # a read-back that differs from the command is the caller's to judge (the daemon's
+            # pump_mismatch); its repeat on the status stream is not a second, uncommanded change
+            with self._exp_lock:
+                self._expected = (float(rate), st.rate)
         self.last_status = st
         return st
 
@@ -865,6 +936,7 @@ class ZenohPump(Pump):
             self.stats.ok()
             self._status_seq = seq
             self.last_status = st
+            self._check_commanded(st, "status publication")
         except Exception:
             log.exception("status callback on %s failed", self.keys.pump_status)
 

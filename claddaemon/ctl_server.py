@@ -303,9 +303,11 @@ class CtlServer:
     def _refused_key(self, query: zenoh.Query, req: dict, reason: str) -> None:
         with self._lock:
             self.refused += 1
-        log.warning("bed %r: %s refused: %s", self.bed, req["cmd"], reason)
-        with contextlib.suppress(RuntimeError):
-            self.aloop.call_soon_threadsafe(self._record_refused, req["cmd"], reason)
+            n = self.refused
+        if n <= 20 or n % 1000 == 0:  # a flood is counted, not recorded one by one
+            log.warning("bed %r: %s refused (%d so far): %s", self.bed, req["cmd"], n, reason)
+            with contextlib.suppress(RuntimeError):
+                self.aloop.call_soon_threadsafe(self._record_refused, req["cmd"], reason)
         self._reply_err(query, req["seq"], "forbidden", reason)
 
     def _record_refused(self, cmd: str, reason: str) -> None:

@@ -231,6 +231,9 @@ def acl(bed: str, operators: Iterable[str] = (), stations: Iterable[str] = ()) -
         _rule("daemon-in", "ingress", ["query"], [pump, adv]),
         _rule("daemon-in-sub", "ingress", ["declare_subscriber"], [sample, status]),
         _rule("daemon-in-alive", "ingress", ["liveliness_token"], [f"{p}/alive/daemon", f"{p}/alive/ctl"]),
+        # (in an operator's or station's own session: the daemon's command server answers)
+        _rule("daemon-in-ctl", "ingress", ["reply", "declare_queryable"], [f"{p}/ctl/**"]),
+        _rule("daemon-out-ctl", "egress", ["query"], [f"{p}/ctl/**"]),
         _rule("any-in-alive-read", "ingress", lv_read, [alive]),
         _rule("daemon-out", "egress", ["put"], [sample, status]),
         _rule("daemon-out-reply", "egress", ["reply", "declare_queryable"], [pump, adv]),
@@ -251,8 +254,8 @@ def acl(bed: str, operators: Iterable[str] = (), stations: Iterable[str] = ()) -
     subjects = [{"id": "daemon", "cert_common_names": [f"daemon:{bed}"]},
                 {"id": "device", "cert_common_names": [f"device:{bed}"]}]
     policies = [
-        {"rules": ["daemon-in", "daemon-in-sub", "daemon-in-alive", "any-in-alive-read", "daemon-out",
-                   "daemon-out-reply", "any-out-alive"], "subjects": ["daemon"]},
+        {"rules": ["daemon-in", "daemon-in-sub", "daemon-in-alive", "daemon-in-ctl", "daemon-out-ctl",
+                   "any-in-alive-read", "daemon-out", "daemon-out-reply", "any-out-alive"], "subjects": ["daemon"]},
         {"rules": ["device-in", "device-in-reply", "device-in-alive", "any-in-alive-read", "device-out",
                    "device-out-sub", "any-out-alive"], "subjects": ["device"]},
     ]

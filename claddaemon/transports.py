@@ -36,7 +36,8 @@ async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
             ep = f"unixsock-stream/{path}"
             srv_session = await asyncio.to_thread(zenoh.open, zt.server_config(listen=[ep]))
             stack.callback(srv_session.close)
-            server = BedServer(bed, bed_id, srv_session)
+            server = BedServer(bed, bed_id, srv_session,
+                               max_rate=cfg.session.u_max_mg_kg_min * float(bed.patient.weight))
             stack.enter_context(server)
             connect, ident = [ep], None
         if not connect:

@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         print(f"claddaemon-sim: {e}", file=sys.stderr)
         return 2
     try:
-        serve(bed, cfg.session.bed, zcfg, stop=stop,
+        serve(bed, cfg.session.bed, zcfg, stop=stop, max_rate=u_max,
               ready=lambda s: print(f"claddaemon-sim: bed {cfg.session.bed!r} patient {patient.id} seed "
                                     f"{cfg.session.seed} on {', '.join(listen)}", flush=True))
     except zenoh.ZError as e:

@@ -24,6 +24,7 @@ import argparse
 import contextlib
 import importlib
 import logging
+import math
 import signal
 import sys
 import threading
@@ -70,9 +71,17 @@ class BedServer:
     answered / rejected), `dropped` (no-reply faults).
     """
 
-    def __init__(self, bed: Any, bed_id: str, session: zenoh.Session, *,
+    def __init__(self, bed: Any, bed_id: str, session: zenoh.Session, *, max_rate: float | None = None,
                  on_daemon_appear: Callable[[str], Any] | None = None,
                  on_daemon_vanish: Callable[[str], Any] | None = None):
+        """max_rate: the pump's highest rate (mg/min; the session's u_max): set_rate outside
+        [0, max_rate] is refused (bad_request) and the pump left as it was.  None: the bed's
+        patient weight x 1 mg/kg/min (the default u_max), or no bound if the bed has no patient."""
+        if max_rate is None and getattr(bed, "patient", None) is not None:
+            max_rate = 1.0 * float(bed.patient.weight)
+        if max_rate is not None and not (math.isfinite(max_rate) and max_rate > 0):
+            raise ValueError(f"max_rate = {max_rate!r} mg/min: must be finite and > 0")
+        self.max_rate = max_rate
         self.bed = bed
         self.keys = BedKeys(bed_id)
         self.session = session
@@ -176,6 +185,9 @@ class BedServer:
                     if cmd not in PUMP_COMMANDS:
                         raise SchemaError(f"unknown pump command {cmd!r}; known: {PUMP_COMMANDS}")
                     rate = num_field(m, "rate") if cmd == "set_rate" else None
+                    hi = self.max_rate if self.max_rate is not None else math.inf
+                    if rate is not None and not 0.0 <= rate <= hi:
+                        raise SchemaError(f"rate {rate!r} mg/min outside [0, {hi:g}]: refused, pump unchanged")
                 except SchemaError as e:
                     self._reject(query, where, None, str(e))
                     return
@@ -226,12 +238,13 @@ class BedServer:
 
 
 def serve(bed: Any, bed_id: str, config: zenoh.Config | None = None, *,
-          stop: threading.Event | None = None, ready: Callable[[BedServer], Any] | None = None) -> None:
+          stop: threading.Event | None = None, ready: Callable[[BedServer], Any] | None = None,
+          max_rate: float | None = None) -> None:
     """Open a session (default: listen on tcp/127.0.0.1:7447), serve `bed` until `stop` is set."""
     stop = stop or threading.Event()
     session = zenoh.open(config if config is not None else server_config())
     try:
-        with BedServer(bed, bed_id, session) as server:
+        with BedServer(bed, bed_id, session, max_rate=max_rate) as server:
             if ready:
                 ready(server)
             stop.wait()

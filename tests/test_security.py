@@ -109,7 +109,8 @@ def pkidir(tmp_path_factory):
     assert pki.main(["init", str(d)]) == 0
     for args in (["--role", "daemon", "--bed", "bedS"], ["--role", "device", "--bed", "bedS"],
                  ["--role", "device", "--bed", "other"], ["--role", "daemon", "--bed", "other"],
-                 ["--role", "operator", "alice"], ["--role", "operator", "mallory"], ["--role", "station", "st1"]):
+                 ["--role", "operator", "alice"], ["--role", "operator", "bob"], ["--role", "operator", "mallory"],
+                 ["--role", "station", "st1"]):
         assert pki.main(["issue", "--dir", str(d), *args]) == 0
     return d
 
@@ -150,3 +151,259 @@ def test_identity_refuses_partial_settings_and_readable_keys(pkidir, tmp_path):
     s.key = str(bad)
     with pytest.raises(EndpointError, match="chmod 600"):
         identity_from(s)
+
+
+# ------------------------------------------------------------------ attacks on a running pair
+import json  # noqa: E402
+import signal  # noqa: E402
+import sqlite3  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from claddaemon import ctl  # noqa: E402
+from claddaemon.security import Identity  # noqa: E402
+
+ATTACK = str(Path(__file__).with_name("_attack.py"))
+BED = "bedS"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Pair:
+    """claddaemon-sim + claddaemon as two processes (paced fast, so attacks land mid-session)."""
+
+    def __init__(self, tmp: Path, env: dict, sim_args: list, daemon_args: list, dev_ep: str, ctl_ep: str,
+                 status_ident=None, runtime: str = ""):
+        self.tmp, self.env, self.dev_ep, self.ctl_ep = tmp, env, dev_ep, ctl_ep
+        self.status_ident, self.runtime = status_ident, runtime
+        self.rec = tmp / "rec.db"
+        self.attacks: dict[str, dict] = {}
+        self.sim = subprocess.Popen([PY, "-m", "sim_devices.cli", "--bed", BED, *sim_args], env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.daemon = subprocess.Popen([PY, "-m", "claddaemon.cli", "--bed", BED, "--speed", "300", "--duration",
+                                        "600", "--record", str(self.rec), "-q", *daemon_args], env=env,
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def status(self, timeout=30.0) -> dict:
+        t_end = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < t_end:
+            assert self.daemon.poll() is None, self.daemon.communicate()[1][-3000:]
+            try:
+                [m] = ctl.send("status", bed=BED, connect=[self.ctl_ep], timeout_s=5, identity=self.status_ident,
+                               runtime_dir=self.runtime)
+                last = m.get("status")
+                if last and last.get("accepting"):
+                    return last
+            except ctl.NoDaemon:
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"daemon not accepting commands: {last}")
+
+    def attack(self, name: str, *args, endpoint: str | None = None) -> dict:
+        """Run one attack as its own process; remember its output and the session time it ran at."""
+        t0 = self.status()["t"]
+        r = subprocess.run([PY, ATTACK, args[0], BED, endpoint or self.dev_ep, *args[1:]], env=self.env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        out["t0"], out["t1"] = t0, self.status()["t"]
+        self.attacks[name] = out
+        return out
+
+    def finish(self) -> None:
+        self.daemon.send_signal(signal.SIGINT)
+        _, err = self.daemon.communicate(timeout=60)
+        self.daemon_err = err
+        self.sim.send_signal(signal.SIGINT)
+        self.sim.communicate(timeout=30)
+        con = sqlite3.connect(self.rec)
+        con.row_factory = sqlite3.Row
+        self.events = [dict(r) for r in con.execute("SELECT t_min, level, kind, message, data_json FROM events")]
+        self.ticks = [dict(r) for r in con.execute("SELECT k, t_min, y_valid, u, mode FROM ticks ORDER BY k")]
+        self.rx = [dict(r) for r in con.execute("SELECT t_min, device, kind, payload FROM device_messages "
+                                                 "WHERE direction = 'rx'")]
+        con.close()
+
+    def kill(self) -> None:
+        for p in (self.daemon, self.sim):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+
+    def ev(self, kind: str) -> list[dict]:
+        return [e for e in self.events if e["kind"] == kind]
+
+
+def _wait(pair: Pair, pred, what: str, timeout: float = 20.0) -> dict:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        st = pair.status()
+        if pred(st):
+            return st
+        time.sleep(0.1)
+    raise AssertionError(f"not reached: {what} (last status {st})")
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    """The default pair (no certificates: private unix sockets), attacked by a same-user process:
+    what defence in depth must catch when the socket's file permissions do not apply."""
+    tmp = tmp_path_factory.mktemp("plain")
+    rt = tmp / "rt"
+    env = dict(os.environ, CLADDAEMON_RUNTIME_DIR=str(rt))
+    pair = Pair(tmp, env, [], ["--ctl-listen", "local"], f"unixsock-stream/{rt}/bed-{BED}.sock",
+                f"unixsock-stream/{rt}/ctl-{BED}.sock", runtime=str(rt))
+    try:
+        pair.status()
+        _wait(pair, lambda s: s["mode"] == "auto", "closed loop")
+        pair.attack("seq_jump", "marker", "--seq", str(10**9), "--t", str(pair.status()["t"]))
+        pair.attack("flood", "garbage", "--n", "3000")
+        pair.attack("too_fast", "set_rate", "--rate", "1000")
+        pair.attack("huge", "set_rate", "--rate", "1e308")
+        pair.attack("ctl_claim", "ctl", "--cmd", "set_point", "--arg", "0.55", endpoint=pair.ctl_ep)
+        pair.attack("uncommanded", "set_rate", "--rate", "50")
+        pair.attacks["stopped"] = _wait(pair, lambda s: s["mode"] == "stopped", "pump stopped")
+        pair.attack("dup_pump", "dup_pump", "--hold", "1.5")
+        pair.finish()
+        yield pair
+    finally:
+        pair.kill()
+
+
+def test_plain_device_refuses_rates_outside_0_umax_and_nonfinite(plain):
+    for name in ("too_fast", "huge"):
+        [(kind, payload)] = plain.attacks[name]["replies"]
+        assert kind == "err" and "outside [0, 79.5]" in payload, payload
+    rates = [float(p["payload"].split("rate=")[1].split()[0]) for p in plain.rx if p["device"] == "pump"]
+    assert rates and max(rates) <= 79.5 + 1e-9  # the pump never ran faster than u_max
+
+
+def test_plain_forged_seq_jump_is_refused_counted_and_does_not_poison_later_samples(plain):
+    t0 = plain.attacks["seq_jump"]["t0"]
+    [e, *_] = [e for e in plain.ev("link_refused") if "seq_jumps" in e["message"]]
+    assert e["t_min"] >= t0 - 1e-9
+    after = [t for t in plain.ticks if t0 + 1.0 < t["t_min"] < plain.attacks["uncommanded"]["t0"]]
+    assert after and all(t["y_valid"] for t in after)  # real samples still used
+    assert all(json.loads(p["payload"].replace("seq=", '{"seq":').split()[0] + "}")["seq"] < 10**6
+               for p in plain.rx if p["device"] == "monitor")
+
+
+def test_plain_flood_of_malformed_samples_is_counted_in_few_rate_limited_events(plain):
+    ev = [e for e in plain.ev("link_refused") if e["message"].startswith("monitor rejected")]
+    total = max(json.loads(e["data_json"])["total"] for e in ev)
+    assert total == 3000  # every one counted (the forged seq jump is counted apart, in seq_jumps)
+    assert len(ev) <= 1 + len(plain.ticks) // 12 and len(ev) < 20  # ... in a bounded number of events
+    assert sum(json.loads(e["data_json"])["new"] for e in ev) == total
+
+
+def test_plain_uncommanded_rate_raises_a_high_alarm_and_stops_the_pump(plain):
+    [e, *_] = plain.ev("pump_uncommanded")
+    assert e["level"] == "ALARM_HIGH" and "50" in e["message"]
+    assert any(a["level"] == "ALARM_HIGH" for a in plain.ev("alarm_pump_uncommanded"))
+    t1 = plain.attacks["stopped"]["t"]
+    later = [t for t in plain.ticks if t["t_min"] >= t1]
+    assert later and all(t["u"] == 0.0 and t["mode"] == "stopped" for t in later)
+
+
+def test_plain_duplicate_pump_raises_an_alarm_and_is_recorded(plain):
+    [e, *_] = plain.ev("duplicate_device")
+    assert e["level"] == "ALARM_HIGH" and "pump" in e["message"]
+    assert plain.ev("alarm_duplicate_device")
+
+
+def test_plain_ctl_sender_is_recorded_as_an_unauthenticated_claim(plain):
+    [e] = [e for e in plain.ev("operator_command") if "0.55" in e["message"]]
+    assert "unauthenticated; claims 'bob@forged'" in e["message"]
+
+
+def _toml(path: Path, pkidir: Path, stem: str, transport: str = "", extra: str = "") -> Path:
+    path.write_text(f"""[session]
+bed = "{BED}"
+[transport]
+{transport}
+[security]
+ca = "{pkidir / 'ca.pem'}"
+cert = "{pkidir / f'{stem}.pem'}"
+key = "{pkidir / f'{stem}.key'}"
+{extra}
+""")
+    return path
+
+
+@pytest.fixture(scope="module")
+def mtls(tmp_path_factory, pkidir):
+    """The pair with certificates on loopback TLS: mutual TLS + deny-by-default access control."""
+    tmp = tmp_path_factory.mktemp("mtls")
+    p_dev, p_ctl = _free_port(), _free_port()
+    dev_ep, ctl_ep = f"tls/127.0.0.1:{p_dev}", f"tls/127.0.0.1:{p_ctl}"
+    sim_toml = _toml(tmp / "sim.toml", pkidir, "device_bedS")
+    d_toml = _toml(tmp / "daemon.toml", pkidir, "daemon_bedS",
+                   f'zenoh_connect = ["{dev_ep}"]\nctl_listen = ["{ctl_ep}"]',
+                   'operators = ["alice", "bob"]\nstations = ["st1"]')
+    station = Identity(ca=str(pkidir / "ca.pem"), cert=str(pkidir / "station_st1.pem"),
+                       key=str(pkidir / "station_st1.key"))
+    env = dict(os.environ, CLADDAEMON_RUNTIME_DIR=str(tmp / "rt"))
+    pair = Pair(tmp, env, ["--config", str(sim_toml), "--listen", dev_ep], ["--config", str(d_toml)], dev_ep,
+                ctl_ep, status_ident=station)
+    pk = ["--pki", str(pkidir)]
+    try:
+        _wait(pair, lambda s: s["mode"] == "auto", "closed loop")
+        for cert in (None, "station_st1", "device_other", "daemon_other", "operator_alice"):
+            pair.attack(f"set_rate {cert}", "set_rate", "--rate", "50", *pk, *(["--cert", cert] if cert else []))
+        pair.attack("plain tcp", "set_rate", "--rate", "50", endpoint=f"tcp/127.0.0.1:{p_dev}")
+        pair.attack("advance", "advance", "--t", "590", *pk, "--cert", "daemon_other")
+        t = pair.status()["t"]
+        pair.attack("marker", "marker", "--n", "30", "--seq", "200", "--t", str(t), *pk, "--cert", "device_other")
+        for cert in ("station_st1", "operator_mallory"):
+            pair.attack(f"ctl {cert}", "ctl", "--cmd", "mode", "--arg", "stop", "--who", cert.split("_")[1],
+                        *pk, "--cert", cert, endpoint=ctl_ep)
+        pair.attack("ctl station status", "ctl", "--cmd", "status", *pk, "--cert", "station_st1", endpoint=ctl_ep)
+        pair.attack("ctl alice as bob", "ctl", "--cmd", "mode", "--arg", "stop", "--who", "bob", *pk,
+                    "--cert", "operator_alice", endpoint=ctl_ep)
+        pair.attack("ctl alice", "ctl", "--cmd", "manual_rate", "--arg", "5", "--who", "alice", *pk,
+                    "--cert", "operator_alice", endpoint=ctl_ep)
+        pair.attacks["manual"] = _wait(pair, lambda s: s["mode"] == "manual" and s["rate"] == 5.0, "manual 5")
+        pair.finish()
+        yield pair
+    finally:
+        pair.kill()
+
+
+def _refused(out: dict) -> bool:
+    return not out["connected"] or out.get("replies") == []
+
+
+def test_mtls_only_the_daemon_certificate_commands_the_pump(mtls):
+    for cert in (None, "station_st1", "device_other", "daemon_other", "operator_alice"):
+        assert _refused(mtls.attacks[f"set_rate {cert}"]), (cert, mtls.attacks[f"set_rate {cert}"])
+    assert _refused(mtls.attacks["plain tcp"])
+    assert not mtls.ev("pump_uncommanded")  # nothing reached the pump: nothing to catch
+    rates = [float(p["payload"].split("rate=")[1].split()[0]) for p in mtls.rx if p["device"] == "pump"]
+    assert rates and 50.0 not in rates
+
+
+def test_mtls_only_the_daemon_drives_the_clock_and_only_the_device_publishes_the_marker(mtls):
+    assert _refused(mtls.attacks["advance"])
+    values = [p["payload"] for p in mtls.rx if p["device"] == "monitor"]
+    assert values and not any("value=0.3123" in v for v in values)
+    assert not [e for e in mtls.ev("link_refused") if "seq_jumps" in e["message"] or "stale" in e["message"]]
+    late = [t for t in mtls.ticks if t["t_min"] > mtls.attacks["marker"]["t1"]]
+    assert late and all(t["y_valid"] for t in late)
+
+
+def test_mtls_ctl_needs_an_operator_certificate_and_records_its_identity(mtls):
+    for name in ("ctl station_st1", "ctl operator_mallory", "ctl alice as bob"):
+        assert _refused(mtls.attacks[name]), (name, mtls.attacks[name])
+    [(kind, payload)] = mtls.attacks["ctl station status"]["replies"]  # a station reads status
+    assert kind == "ok" and '"accepted":true' in payload
+    [(kind, payload)] = mtls.attacks["ctl alice"]["replies"]
+    assert kind == "ok" and '"accepted":true' in payload
+    [e] = mtls.ev("operator_command")
+    assert "from ctl operator:alice (certificate)" in e["message"] and "bob" not in e["message"]
+    t1 = mtls.attacks["manual"]["t"]
+    assert all(t["u"] == 5.0 for t in mtls.ticks if t["t_min"] > t1)

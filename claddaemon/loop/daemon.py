@@ -4,7 +4,9 @@ Each tick k (deadline t_k = k T_u on the session clock):
   1. if simulated, move the bed's time to t_k and wait for its samples;
   2. take the latest marker sample and validate it (safety layer);
   3. run the controller on a valid, new sample;
-  4. let the safety layer decide the rate; command the pump, read it back;
+  4. check the device links (an uncommanded pump rate, a duplicated device: alarm and stop;
+     refused traffic recorded, rate-limited), let the safety layer decide the rate; command
+     the pump, read it back;
   5. record the tick (SQLite) and log telemetry (rerun).
 An overrun (a deadline passed while the previous tick ran) skips to the next
 deadline; it is counted and logged, never caught up in a burst.
@@ -13,6 +15,7 @@ deadline; it is counted and logged, never caught up in a burst.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import gc
 import logging
@@ -24,6 +27,7 @@ import numpy as np
 from claddaemon.devices import DeviceError, MarkerSource, Pump, PumpAlarm, PumpStatus, SimClock
 
 from ..control.base import Controller
+from ..safety.alarms import AlarmKind
 from ..safety.events import SupervisorEvent
 from ..session import SessionPlan
 from ..study.metrics import METRICS, session_metrics
@@ -101,6 +105,11 @@ class ControlLoop:
         self._started = False
         self._running = False
         self._ticks_this_run = 0
+        self.link_event_every = 12  # ticks: at most one "link_refused" event per counter this often
+        self._link_seen: dict[str, int] = {}
+        self._link_event_k: dict[str, int] = {}
+        self._aloop: asyncio.AbstractEventLoop | None = None
+        self._emergency: asyncio.Task | None = None
 
     def request_stop(self, why: str = "signal") -> None:
         self.result.stopped_by = why
@@ -210,6 +219,9 @@ class ControlLoop:
             self.clock.start(plan.t[start_k] if start_k < plan.n_ticks else 0.0)
         wall0 = time.perf_counter()
         k = start_k
+        self._aloop = asyncio.get_running_loop()
+        if hasattr(self.pump, "on_uncommanded"):  # the zenoh pump reports foreign rates as they happen
+            self.pump.on_uncommanded = self._uncommanded_thread
         self._running = True
         self._ticks_this_run = 0
         try:
@@ -272,6 +284,7 @@ class ControlLoop:
                     self.event(t_k, "ALARM_HIGH", "controller_exception", f"{type(e).__name__}: {e}; "
                                "controller state reset, the supervisor falls back")
                     self.ctrl.reset(np.array([self.u_applied]))
+            self._check_links(t_k)
             d = self.sup.decide(t_k, verdict, u_c, y_sp, self.pump_ok, Tu)
             if d.reengage:
                 self.ctrl.bumpless(np.array([d.u]))
@@ -299,6 +312,81 @@ class ControlLoop:
             k += 1
             self._ticks_this_run += 1
             self.result.k_end = min(k, plan.n_ticks)
+
+    # ------------------------------------------------------------------ device links
+    def _uncommanded_thread(self, st: PumpStatus, why: str) -> None:
+        """Zenoh thread: the pump runs at a rate nobody here commanded: stop it now (loop thread)."""
+        if self._aloop is not None:
+            with contextlib.suppress(RuntimeError):  # loop closed
+                self._aloop.call_soon_threadsafe(self._emergency_stop, why)
+
+    def _emergency_stop(self, why: str) -> None:
+        if not self._running or (self._emergency is not None and not self._emergency.done()):
+            return
+
+        async def stop():
+            try:
+                await self.pump.stop()
+            except DeviceError as e:
+                log.error("emergency stop after an uncommanded pump rate failed: %s", e)
+        log.error("uncommanded pump rate (%s): stopping the pump now", why)
+        self._emergency = asyncio.ensure_future(stop())
+
+    def _check_links(self, t: float) -> None:
+        """Before each decision: what the devices did that this daemon did not ask for.
+
+        A pump running at a rate not commanded (status publications, pump.take_uncommanded) and
+        a second device answering for this bed (duplicate replies) raise a high-priority alarm
+        and stop the infusion (supervisor.device_integrity).  Refused traffic (malformed
+        payloads, forged sequence jumps, stale samples) is recorded as "link_refused" events,
+        at most one per counter every link_event_every ticks, so a flood cannot grow the record
+        without bound (the event carries the count since the last one)."""
+        take = getattr(self.pump, "take_uncommanded", None)
+        u = take() if take is not None else None
+        if u is not None:
+            st, why = u
+            self.sup.device_integrity(t, AlarmKind.PUMP_UNCOMMANDED, f"{why}: infusion stopped")
+            self.event(t, "ALARM_HIGH", "pump_uncommanded", why,
+                       {"rate": st.rate, "running": st.running, "count": getattr(self.pump, "uncommanded", 1)})
+        for name, dev in (("pump", self.pump), ("sim clock", self.sim_clock)):
+            n = int(getattr(dev, "duplicates", 0) or 0) if dev is not None else 0
+            key = f"{name} duplicates"
+            if n > self._link_seen.get(key, 0):
+                msg = f"{n} extra replies from the {name} of this bed: two devices answer for it"
+                self.sup.device_integrity(t, AlarmKind.DUPLICATE_DEVICE, f"{msg}: infusion stopped")
+                if self._due(key):
+                    self._link_seen[key] = n
+                    self.event(t, "ALARM_HIGH", "duplicate_device", msg, {"device": name, "extra_replies": n})
+        counters = []
+        for name, dev, attrs in (("monitor", self.monitor, ("rejected", "seq_jumps", "stale")),
+                                 ("pump", self.pump, ("rejected",)), ("sim clock", self.sim_clock, ("rejected",))):
+            if dev is None:
+                continue
+            for a in attrs:
+                v = getattr(dev, a, None)
+                if v is None and a == "rejected":
+                    v = getattr(getattr(dev, "stats", None), "rejected", None)
+                if isinstance(v, int):
+                    counters.append((f"{name} {a}", v, dev))
+        for key, v, dev in counters:
+            stats = getattr(dev, "stats", None)
+            seen = self._link_seen.get(key, 0)
+            if v <= seen:
+                continue
+            if not self._due(key):
+                continue  # rate limit: the next event carries the sum
+            self._link_seen[key] = v
+            last = getattr(dev, "last_jump", None) if key.endswith("seq_jumps") else getattr(stats, "last_rejection", None)
+            self.event(t, "WARN", "link_refused", f"{key}: {v - seen} more ({v} in all)"
+                       + (f"; last: {last}" if last else ""), {"counter": key, "new": v - seen, "total": v})
+
+    def _due(self, key: str) -> bool:
+        """Rate limit of link events: True (and remembered) if `key` had no event in link_event_every ticks."""
+        last = self._link_event_k.get(key)
+        if last is not None and self.k - last < self.link_event_every:
+            return False
+        self._link_event_k[key] = self.k
+        return True
 
     async def _command_pump(self, t: float, u: float) -> None:
         """Command u (mg/min); pump_ok for the next tick = acknowledged and read back within tolerance."""

@@ -39,6 +39,8 @@ class AlarmKind(enum.StrEnum):
     DOSE_HOUR = "dose_hour_limit"
     DOSE_SESSION = "dose_session_limit"
     UMAX_TIME = "umax_time_limit"
+    PUMP_UNCOMMANDED = "pump_uncommanded"  # the pump runs at a rate the daemon did not command
+    DUPLICATE_DEVICE = "duplicate_device"  # two devices answer for one bed
 
 
 #: kind -> (priority, latched).  Latched where a transient condition must not
@@ -56,6 +58,8 @@ ALARM_SPECS: dict[str, tuple[Priority, bool]] = {
     AlarmKind.DOSE_HOUR: (Priority.MEDIUM, True),
     AlarmKind.DOSE_SESSION: (Priority.HIGH, True),
     AlarmKind.UMAX_TIME: (Priority.MEDIUM, True),
+    AlarmKind.PUMP_UNCOMMANDED: (Priority.HIGH, True),
+    AlarmKind.DUPLICATE_DEVICE: (Priority.HIGH, True),
 }
 
 

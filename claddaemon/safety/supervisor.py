@@ -203,6 +203,16 @@ class SafetySupervisor:
         """End induction; closed loop starts after good_samples_to_resume valid samples."""
         return self._recorded(t, "end_induction", None, lambda t, _v: self._end_induction(t))
 
+    def device_integrity(self, t: float, kind: AlarmKind, message: str) -> None:
+        """A device did what this side never commanded (PUMP_UNCOMMANDED) or a bed has two
+        devices (DUPLICATE_DEVICE): high-priority latched alarm, infusion stopped (mode stopped,
+        rate 0 from the next decide) until the operator resumes.  Takes effect at the next tick."""
+        if kind not in (AlarmKind.PUMP_UNCOMMANDED, AlarmKind.DUPLICATE_DEVICE):
+            raise ValueError(f"device_integrity: {kind!r} is not a device-integrity alarm")
+        self._pending += self.alarms.raise_(kind, t, message)
+        if self._mode != Mode.STOPPED:
+            self._set_mode(t, Mode.STOPPED, message)
+
     def command(self, t: float, kind: str, value: Any = None) -> tuple[bool, str]:
         """Operator command; returns (accepted, reason).  Takes effect at the next tick.
 

@@ -1,0 +1,112 @@
+"""An attacker, run as its own process by tests/test_security.py (issue 10's attacks).
+
+    python tests/_attack.py ATTACK BED ENDPOINT [--cert STEM --pki DIR] [args]
+
+Opens a zenoh *client* session (a client is routed by the peer it connects to, so it reaches
+the daemon through the device server), does one thing, prints one JSON line with what it saw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import zenoh
+
+from adapters import zenoh_transport as zt
+
+
+def session(ep: str, pki: str | None, cert: str | None):
+    d = {"mode": "client", "connect": {"endpoints": [ep], "timeout_ms": 1000, "exit_on_failure": True},
+         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    if ep.startswith("tls/"):
+        tls = {"root_ca_certificate": f"{pki}/ca.pem", "verify_name_on_connect": True}
+        if cert:
+            tls.update(connect_certificate=f"{pki}/{cert}.pem", connect_private_key=f"{pki}/{cert}.key",
+                       enable_mtls=True)
+        d["transport"] = {"link": {"tls": tls}}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(d)))
+
+
+def replies(s, key: str, payload: bytes, timeout: float = 1.0) -> list:
+    out = []
+    for r in s.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                   consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            out.append(["ok", r.ok.payload.to_string()])
+        elif r.replier_id is not None and r.err.payload.to_bytes() != b"Timeout":
+            out.append(["err", r.err.payload.to_string()])
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("attack")
+    p.add_argument("bed")
+    p.add_argument("endpoint")
+    p.add_argument("--pki")
+    p.add_argument("--cert")
+    p.add_argument("--rate", type=float, default=1000.0)
+    p.add_argument("--t", type=float, default=590.0)
+    p.add_argument("--seq", type=int, default=10**9)
+    p.add_argument("--n", type=int, default=1)
+    p.add_argument("--value", type=float, default=0.3123)
+    p.add_argument("--hold", type=float, default=2.0)
+    p.add_argument("--who")
+    p.add_argument("--cmd", default="mode")
+    p.add_argument("--arg")
+    a = p.parse_args()
+    k = zt.BedKeys(a.bed)
+    try:
+        s = session(a.endpoint, a.pki, a.cert)
+    except Exception as e:  # the link itself was refused
+        print(json.dumps({"connected": False, "error": str(e)[:200]}))
+        return 0
+    time.sleep(0.3)  # let declarations propagate
+    res: dict = {"connected": True}
+    if a.attack == "set_rate":
+        res["replies"] = replies(s, k.pump_cmd, zt.encode(zt.K_PUMP_CMD, 0, cmd="set_rate", rate=a.rate))
+    elif a.attack == "advance":
+        res["replies"] = replies(s, k.sim_advance, zt.encode(zt.K_ADVANCE, 0, t=a.t))
+    elif a.attack == "marker":
+        pub = s.declare_publisher(k.sample)
+        for i in range(a.n):
+            pub.put(zt.encode(zt.K_SAMPLE, a.seq + i, t=a.t + i * 0.0833, value=a.value, quality=100.0,
+                              status="ok"))
+            time.sleep(0.01)
+        res["published"] = a.n
+    elif a.attack == "garbage":
+        pub = s.declare_publisher(k.sample)
+        for i in range(a.n):
+            pub.put(b"\xff not json %d" % i)
+        time.sleep(0.2)
+        res["published"] = a.n
+    elif a.attack == "dup_pump":
+        def answer(q):
+            m = zt.decode(q.payload)
+            st = {"rate": float(m.get("rate", 0.0)), "volume_ml": 0.0, "running": m.get("rate", 0) > 0,
+                  "alarm": None, "t": 0.0}
+            q.reply(q.key_expr, zt.encode(zt.K_PUMP_ACK, 0, req=m["seq"], cmd=m.get("cmd"), status=st))
+        qa = s.declare_queryable(k.pump_cmd, answer)
+        time.sleep(a.hold)
+        qa.undeclare()
+        res["held"] = a.hold
+    elif a.attack == "ctl":
+        value = a.arg
+        if a.cmd in ("manual_rate", "set_point") and value is not None:
+            value = float(value)
+        key = f"{k.prefix}/ctl/status" if a.cmd == "status" else \
+            f"{k.prefix}/ctl/cmd" + (f"/{a.who}" if a.who else "")
+        res["replies"] = replies(s, key, zt.encode("ctl.cmd", 0, cmd=a.cmd, value=value, client="bob@forged"))
+    else:
+        print(json.dumps({"error": f"unknown attack {a.attack}"}))
+        return 2
+    s.close()
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
