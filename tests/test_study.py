@@ -85,11 +85,11 @@ def test_paper_findings_report_what_holds_and_only_what_applies():
     f = {name: (ok, detail) for name, ok, detail in paper_findings(rows)}
     assert len(f) == 4
     assert f["T_u 5 s, V 0.0001: median inaccuracy PID < ILQG(1e13) < LQG(1e13)"] == (True, "3.20 < 3.70 < 3.90")
-    assert f["T_u 5 s, V 0.0001: ILQG(rho 1e+13, K_I 10) |median bias| < 1.5 %"] == (False, "+1.70 %")
-    assert f["T_u 5 s, V 0.0001: PID |median bias| < 1.5 %"][0]
+    assert f["T_u 5 s, V 0.0001: ILQG(rho 1e13, K_I 10) median bias within +/-1.5 %"] == (False, "+1.70 %")
+    assert f["T_u 5 s, V 0.0001: PID median bias within +/-1.5 %"][0]
     assert f["T_u 5 s, V 0.0001: LQG(1e6) median bias <= -5 %, u_avg spread < 5 % of median"][0]
     assert "3 of 4 hold" in findings_markdown(paper_findings(rows))
-    assert paper_findings([row("pid", "", "", 3.2, 2.0)]) == [("T_u 5 s, V 0.0001: PID |median bias| < 1.5 %", False, "+2.00 %")]
+    assert paper_findings([row("pid", "", "", 3.2, 2.0)]) == [("T_u 5 s, V 0.0001: PID median bias within +/-1.5 %", False, "+2.00 %")]
 
 
 def test_a_single_session_rerun_alone_equals_its_lane_in_a_batch():
@@ -150,7 +150,7 @@ def test_study_cli_writes_every_output(tmp_path):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (out / name).stat().st_size > 10000, name
     md = (out / "table1.md").read_text()
     assert md.count("\n| pid |") == 2 and md.count("\n| ilqg |") == 2
-    assert "## The paper's findings on this run:" in md and "ILQG(rho 1e+06, K_I 1) |median bias| < 1.5 %" in md
+    assert "## The paper's findings on this run:" in md and "ILQG(rho 1e6, K_I 1) median bias within +/-1.5 %" in md
     assert "paper's findings:" in r.stderr
     design = json.loads((out / "design.json").read_text())
     assert {"pid", "lqg"} <= set(next(iter(design.values())))

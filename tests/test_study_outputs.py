@@ -64,3 +64,54 @@ def test_metrics_figure_shows_inaccuracy_and_bias_per_design_with_the_papers_med
                       PAPER.replace(duration_min=20.0))
     plots.metrics_figure(alone, tmp_path, paper_medians())
     assert "paper's Table 1 median" not in (tmp_path / "fig_metrics.svg").read_text()
+
+
+def _md_rows(md: str, first_cell: str) -> list[list[str]]:
+    """Cells of the Markdown table rows starting with `first_cell`, split as a renderer would
+    (on pipes not escaped with a backslash)."""
+    out = []
+    for line in md.splitlines():
+        if line.startswith(f"| {first_cell}"):
+            out.append([c.strip() for c in re.split(r"(?<!\\)\|", line.strip())[1:-1]])
+    return out
+
+
+def _study(tmp_path, *extra):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "claddaemon.cli", "study", "run", "--out", str(out), "--no-figures",
+                        *extra], capture_output=True, text=True, timeout=300)
+    return r, out
+
+
+def test_table1_md_renders_readable_numbers_and_whole_cells(tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text("[scenario]\nduration_min = 30\nsetpoints = [[0, 0.8]]\ndisturbances = []\n")
+    cohort = tmp_path / "c.csv"
+    cohort.write_text("id,age_yr,height_cm,weight_kg,sex\nA,40,170,70,F\nB,60,180,90,M\n")
+    r, out = _study(tmp_path, "--cohort", str(cohort), "--scenario", str(sc), "--design", "pid", "--design",
+                    "ilqg:1e13:10", "--design", "ilqg:1e13:3", "--Tu", "5", "--V", "1e-4")
+    assert r.returncode == 0, r.stderr
+    md = (out / "table1.md").read_text()
+    rows = _md_rows(md, "ilqg")
+    assert [c[:3] for c in rows] == [["ilqg", "1e13", "10"], ["ilqg", "1e13", "3"]]
+    assert all(len(c) == 11 for c in rows)
+    # the findings table: 3 cells per row, verdict and our value intact
+    findings = [c for c in _md_rows(md, "T_u") if "median bias" in c[0]]
+    assert findings and all(len(c) == 3 and c[1] in ("yes", "**no**") and c[2].endswith(" %") for c in findings)
+    # only configurations the paper reported are checked: ilqg K_I = 3 is not one of them
+    assert [c[0] for c in findings] == ["T_u 5 s, V 0.0001: PID median bias within +/-1.5 %",
+                                        "T_u 5 s, V 0.0001: ILQG(rho 1e13, K_I 10) median bias within +/-1.5 %"]
+    # a custom cohort and scenario: no claim about how the paper's cohort compares to ours
+    assert "heavier and older" not in md and f"This run: cohort {cohort}, scenario {sc}, not the paper's" in md
+    assert "the paper made them for its own cohort and scenario" in md
+
+
+def test_study_out_is_checked_before_any_simulation(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    for out, message in ((f, "exists and is not a directory"), (f / "sub", "cannot write there")):
+        r = subprocess.run([sys.executable, "-m", "claddaemon.cli", "study", "paper", "--out", str(out)],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and f"--out {out}: {message}" in r.stderr, r.stderr
+        assert "sessions:" not in r.stderr  # nothing was simulated
+    assert f.read_text() == "keep me"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 from ..cohort import CohortError, load_cohort
@@ -25,6 +26,22 @@ def _design(text: str) -> ControllerDesign:
         return ControllerDesign(kind, rho, KI)
     except (ValueError, IndexError) as e:
         raise argparse.ArgumentTypeError(f"{text!r}: {e}; use pid | lqg:RHO | ilqg:RHO:KI") from None
+
+
+class OutDirError(ValueError):
+    pass
+
+
+def check_out_dir(out: Path) -> None:
+    """Create `out` (with parents) and check that files can be written in it, before any work."""
+    if out.exists() and not out.is_dir():
+        raise OutDirError(f"--out {out}: exists and is not a directory (give a directory; it is created if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as e:
+        raise OutDirError(f"--out {out}: cannot write there ({e.strerror or e})") from None
 
 
 def parser() -> argparse.ArgumentParser:
@@ -61,9 +78,12 @@ def main(argv=None) -> int:
     try:
         cohort = load_cohort(a.cohort)
         scenario = load_scenario(a.scenario) if a.scenario else PAPER
-    except (CohortError, ScenarioError) as e:
+        check_out_dir(a.out)
+    except (CohortError, ScenarioError, OutDirError) as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
+    setup = None if not (a.cohort or a.scenario) else ", ".join(
+        ([f"cohort {a.cohort}"] if a.cohort else []) + ([f"scenario {a.scenario}"] if a.scenario else []))
     designs = list(PAPER_DESIGNS)
     Tus, Vs, Ty = list(PAPER_TUS), list(PAPER_VS), None
     if a.cmd == "run":
@@ -91,7 +111,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
-    paths = write_outputs(res, a.out, basis, figures=not a.no_figures)
+    paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup)
     found = paper_findings(res.table_rows())
     if found:
         failed = [f"{name} ({detail})" for name, ok, detail in found if not ok]

@@ -48,7 +48,22 @@ def _key(row) -> tuple:
     return (row["controller"], row["rho"] or None, row["KI"] or None, float(row["Tu_s"]), float(row["V"]))
 
 
-def table1_markdown(rows: list[dict]) -> str:
+def num(v) -> str:
+    """1e13 -> '1e13', 1e-06 -> '1e-6', 10.0 -> '10', '' / None -> ''."""
+    if v in ("", None):
+        return ""
+    m, _, e = f"{float(v):g}".partition("e")
+    return f"{m}e{int(e)}" if e else m
+
+
+def _cell(text) -> str:
+    """A Markdown table cell: a pipe in the text would split the cell."""
+    return str(text).replace("|", "\\|")
+
+
+def table1_markdown(rows: list[dict], setup: str | None = None) -> str:
+    """Our Table 1 beside the paper's.  setup: None for the paper's cohort and scenario, else a
+    description of this run's (then the paper's numbers are for orientation only)."""
     def f(r, m):
         return f"{r[m + '_med']:.1f}({r[m + '_min']:.1f},{r[m + '_max']:.1f})"
 
@@ -56,23 +71,29 @@ def table1_markdown(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = PAPER_TABLE1.get(_key(r), ("", "", ""))
-        lines.append(f"| {r['controller']} | {r['rho'] or ''} | {r['KI'] or ''} | {r['Tu_s']:g} | {r['V']:g} | "
+        lines.append(f"| {r['controller']} | {num(r['rho'])} | {num(r['KI'])} | {r['Tu_s']:g} | {r['V']:g} | "
                      f"{f(r, 'inacc')} | {p[0]} | {f(r, 'bias')} | {p[1]} | {f(r, 'uavg')} | {p[2]} |")
+    if setup is None:
+        about = ("Our cohort is heavier and older than the paper's (see docs/reproduction.md), "
+                 "so u_avg is higher.")
+    else:
+        about = (f"This run: {setup}, not the paper's. The paper's columns are its numbers for its own "
+                 "cohort and scenario, for orientation only; empty where the paper reported no such configuration.")
     return ("# Table 1: ours beside the paper's\n\nMedian (min, max) over the cohort (nominal excluded). "
-            "u_avg in mg/min. Our cohort is heavier and older than the paper's (see docs/reproduction.md), "
-            "so u_avg is higher.\n\n" + "\n".join(lines) + "\n")
+            f"u_avg in mg/min. {about}\n\n" + "\n".join(lines) + "\n")
 
 
 def paper_findings(rows: list[dict]) -> list[tuple[str, bool, str]]:
     """The paper's findings (Sec. 3.3) checked on table rows: [(finding, holds, our numbers)].
 
-    Only findings whose rows are present are checked, so a custom grid gets the
-    ones that apply.  Thresholds are those of the reproduction criteria:
-    median inaccuracy PID < ILQG (rho 1e13) < LQG (rho 1e13) per (T_u, V);
-    LQG rho 1e6 median bias <= -5 % with u_avg max - min < 5 % of the median;
-    |median bias| < 1.5 % for every PID and ILQG row.
+    Only configurations the paper reported (PAPER_TABLE1) are checked, and only the
+    findings whose rows are present, so a custom grid gets the ones that apply.
+    Thresholds are those of the reproduction criteria: median inaccuracy PID <
+    ILQG (rho 1e13) < LQG (rho 1e13) per (T_u, V); LQG rho 1e6 median bias <= -5 %
+    with u_avg max - min < 5 % of the median; median bias within +/-1.5 % for
+    every PID and ILQG row.
     """
-    t = {_key(r): r for r in rows}
+    t = {_key(r): r for r in rows if _key(r) in PAPER_TABLE1}
     out = []
     cells = sorted({(k[3], k[4]) for k in t})
     for Tu, V in cells:
@@ -89,32 +110,36 @@ def paper_findings(rows: list[dict]) -> list[tuple[str, bool, str]]:
                         f"bias {r['bias_med']:.2f} %, spread {100 * spread / r['uavg_med']:.1f} %"))
     for k, r in t.items():
         if k[0] in ("pid", "ilqg"):
-            name = "PID" if k[0] == "pid" else f"ILQG(rho {k[1]:g}, K_I {k[2]:g})"
-            out.append((f"T_u {k[3]:g} s, V {k[4]:g}: {name} |median bias| < 1.5 %", abs(r["bias_med"]) < 1.5,
+            name = "PID" if k[0] == "pid" else f"ILQG(rho {num(k[1])}, K_I {num(k[2])})"
+            out.append((f"T_u {k[3]:g} s, V {k[4]:g}: {name} median bias within +/-1.5 %", abs(r["bias_med"]) < 1.5,
                         f"{r['bias_med']:+.2f} %"))
     return out
 
 
-def findings_markdown(findings: list[tuple[str, bool, str]]) -> str:
+def findings_markdown(findings: list[tuple[str, bool, str]], setup: str | None = None) -> str:
     if not findings:
         return ""
     held = sum(ok for _, ok, _ in findings)
-    lines = [f"\n## The paper's findings on this run: {held} of {len(findings)} hold\n",
-             "| finding | holds | ours |", "|---|---|---|"]
-    lines += [f"| {name} | {'yes' if ok else '**no**'} | {detail} |" for name, ok, detail in findings]
+    lines = [f"\n## The paper's findings on this run: {held} of {len(findings)} hold\n"]
+    if setup is not None:
+        lines.append(f"Checked on this run's {setup}; the paper made them for its own cohort and scenario.\n")
+    lines += ["| finding | holds | ours |", "|---|---|---|"]
+    lines += [f"| {_cell(name)} | {'yes' if ok else '**no**'} | {_cell(detail)} |" for name, ok, detail in findings]
     if held < len(findings):
         lines.append("\nWhere and why findings fail is discussed in docs/reproduction.md.")
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool = True) -> dict[str, Path]:
+def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool = True,
+                  setup: str | None = None) -> dict[str, Path]:
+    """Every output of a study into `out`; setup: see table1_markdown."""
     out.mkdir(parents=True, exist_ok=True)
     rows = res.table_rows()
     paths = {"table1.csv": out / "table1.csv", "sessions.csv": out / "sessions.csv", "table1.md": out / "table1.md",
              "design.json": out / "design.json"}
     write_csv(paths["table1.csv"], rows, TABLE_COLUMNS)
     write_csv(paths["sessions.csv"], res.session_rows(), SESSION_COLUMNS)
-    paths["table1.md"].write_text(table1_markdown(rows) + findings_markdown(paper_findings(rows)))
+    paths["table1.md"].write_text(table1_markdown(rows, setup) + findings_markdown(paper_findings(rows), setup))
     designs = {}
     for g in res.groups:
         for V in sorted({ln.V for ln in g.lanes}):
