@@ -32,7 +32,8 @@ def run_parser() -> argparse.ArgumentParser:
         description="Closed-loop anesthesia delivery daemon: reads a depth-of-anesthesia marker, "
                     "commands an infusion pump (PID, LQG or ILQG; Chakravarty et al., IFAC 2020). "
                     "Subcommands: 'claddaemon study --help' (batch studies), 'claddaemon ctl --help' (operator commands), "
-                    "'claddaemon pki --help' (certificates for mTLS).",
+                    "'claddaemon pki --help' (certificates for mTLS), 'claddaemon devices --help' (bench bring-up: "
+                    "probe, replay).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sim", action="store_true", help="simulate patient, pump and monitor (no hardware)")
     p.add_argument("--controller", choices=["pid", "lqg", "ilqg"], help="control law (default pid)")
@@ -58,6 +59,9 @@ def run_parser() -> argparse.ArgumentParser:
                    help="SQLite session record (crash-safe, WAL); if it holds an interrupted session "
                         "(the daemon was killed), that session is resumed with its recorded configuration")
     p.add_argument("--summary-json", metavar="PATH", help="write the session summary as JSON")
+    p.add_argument("--capture", metavar="FILE",
+                   help="serial transport: write every byte on the pump and monitor links, both "
+                        "directions, with times, to FILE (read it with 'claddaemon devices replay FILE')")
     p.add_argument("--status-every", type=int, metavar="N", help="status line every N ticks")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-tick status lines (the final summary line stays)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -75,7 +79,7 @@ def config_from_args(a) -> "Config":
         ("transport", "ctl_listen"): a.ctl_listen,
         ("transport", "pump_port"): a.pump_port, ("transport", "monitor_port"): a.monitor_port,
         ("output", "record"): a.record, ("output", "summary_json"): a.summary_json,
-        ("output", "status_every"): a.status_every,
+        ("output", "status_every"): a.status_every, ("output", "capture"): a.capture,
     }
     if a.sim:  # with --sim both devices are simulated: a real port would be silently unused
         for opt, v in (("--pump-port", a.pump_port), ("--monitor-port", a.monitor_port)):
@@ -97,6 +101,9 @@ def config_from_args(a) -> "Config":
             cfg.set("output", "rerun_target", a.rerun[1])
     if not a.sim and cfg.transport.kind == "embedded" and a.transport is None:
         cfg.set("transport", "kind", "zenoh")
+    if cfg.output.capture and cfg.transport.kind != "serial":
+        raise ConfigError(f"--capture / [output] capture records serial links; the transport is "
+                          f"{cfg.transport.kind!r} (use --transport serial)")
     return cfg
 
 
@@ -110,6 +117,10 @@ def main(argv=None) -> int:
         from .ctl import main as ctl_main
 
         return ctl_main(argv[1:])
+    if argv and argv[0] == "devices":
+        from .bringup import main as devices_main
+
+        return devices_main(argv[1:])
     if argv and argv[0] == "pki":
         from .pki import main as pki_main
 

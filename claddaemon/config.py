@@ -72,6 +72,7 @@ class OutputCfg:
     rerun_target: str = ""
     record: str = ""  # SQLite record path ("" = none)
     summary_json: str = ""
+    capture: str = ""  # serial byte capture (JSON Lines, claddaemon/capture.py; "" = none)
     status_every: int = 0  # ticks between status lines (0: 1 when paced, 120 in lock-step)
 
 

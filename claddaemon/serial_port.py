@@ -28,9 +28,10 @@ def active_capture():
 
 def open_port(path: str, baud: int, *, device: str = "", bytesize: int = 8, parity: str = "N",
               stopbits: int = 1, timeout: float | None = 0.05, write_timeout: float | None = 1.0,
-              exclusive: bool = True):
+              exclusive: bool | None = True):
     """Open `path` at `baud` (8N1, no XON/XOFF, RTS/CTS or DSR/DTR handshake); the input
-    buffer is flushed.  device: a label for the capture ("pump", "monitor")."""
+    buffer is flushed.  device: a label for the capture ("pump", "monitor"); exclusive: lock
+    the port against a second opener (None: pyserial's default)."""
     import serial
 
     ser = serial.Serial(path, baud, bytesize=bytesize, parity=parity, stopbits=stopbits,

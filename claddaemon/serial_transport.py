@@ -207,6 +207,14 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
     from adapters.ne1000 import NE1000Pump
 
     tr = cfg.transport
+    if cfg.output.capture:  # before any port opens: every byte of both links is recorded
+        from .capture import CaptureError, capturing
+
+        try:
+            cap = stack.enter_context(capturing(cfg.output.capture, note="claddaemon session"))
+        except CaptureError as e:
+            raise ConfigError(str(e)) from None
+        log.info("serial transport: capturing both links to %s", cap.path)
     conc = cfg.pump.concentration_mg_ml
     ty_s = cfg.session.Ty_s or cfg.session.Tu_s
     period = vista_period_s(ty_s)

@@ -538,10 +538,12 @@ class NE1000Pump(Pump):
         """Open the port, detect the framing the pump is in, configure it (thread side)."""
         import serial  # pyserial
 
+        from claddaemon.serial_port import open_port  # the shared port layer (--capture hooks here)
+
         self._close_port()
         try:
-            ser = serial.Serial(self.port, self.baud, bytesize=8, parity="N", stopbits=1,
-                                timeout=0.02, write_timeout=max(1.0, self.timeout_s))
+            ser = open_port(self.port, self.baud, device="pump", timeout=0.02,
+                            write_timeout=max(1.0, self.timeout_s), exclusive=None)
         except (serial.SerialException, OSError, ValueError) as e:
             raise DeviceDisconnected(f"{self._tag()}: cannot open port: {e}") from None
         self._ser = ser
