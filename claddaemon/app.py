@@ -343,7 +343,8 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
     if kind == "serial":
         from .transports import open_serial
 
-        return (*await open_serial(cfg, stack, bed, clock=clock, events=events), bed)
+        return (*await open_serial(cfg, stack, bed, clock=clock, events=events,
+                                   u_max=cfg.session.u_max_mg_kg_min * patient.weight), bed)
     raise ConfigError(f"[transport] kind {kind!r}")
 
 

@@ -194,8 +194,11 @@ async def _open_with_retry(dev, what: str, wait_s: float) -> None:
             await asyncio.sleep(OPEN_RETRY_S)
 
 
-async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None):
+async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None,
+                      u_max: float | None = None):
     """(monitor, pump, sim_clock) over serial ports; sim_clock None for real devices.
+
+    ``u_max`` (mg/min, the session's) picks the pump's pinned rate unit (NE1000Pump).
 
     With a SimBed (`--sim`) both devices are emulated on ptys (SerialBed) and driven in
     lock-step by the returned clock.  ``clock`` is the daemon's Clock for the drivers'
@@ -248,7 +251,8 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
         sample_time = None
     pump_drv = NE1000Pump(pump_port, tr.pump_baud, tr.pump_address, concentration_mg_ml=conc,
                           syringe_diameter_mm=tr.syringe_diameter_mm, safe_mode_s=SAFE_MODE_S,
-                          timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time)
+                          timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time, u_max_mg_min=u_max,
+                          events=events)
     mon_drv = BISVistaMonitor(monitor_port, tr.monitor_baud, tr.marker, period, channel=tr.monitor_channel,
                               now_min=mon_time, sample_time=sample_time, open_timeout_s=min(2.0, tr.wait_s))
     pump, monitor = SerialPump(pump_drv, events), SerialMonitor(mon_drv, events)

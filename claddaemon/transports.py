@@ -61,11 +61,12 @@ async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
     return link.monitor, link.pump, link.clock
 
 
-async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None):
+async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None,
+                      u_max: float | None = None):
     """Daemon side over serial ports (NE-1000 pump, BIS Vista monitor).  With a SimBed
     (`--sim --transport serial`) both devices are emulated on pseudo-terminals in this
     process; without, the ports [transport] pump_port / monitor_port are opened.
     See claddaemon/serial_transport.py."""
     from .serial_transport import open_serial as _open_serial
 
-    return await _open_serial(cfg, stack, bed, clock=clock, events=events)
+    return await _open_serial(cfg, stack, bed, clock=clock, events=events, u_max=u_max)

@@ -16,12 +16,22 @@ is called (from the emulator thread) whenever the applied rate changes, with 0
 when the plunger stops.  The safe-mode watchdog counts seconds of the same
 clock (``now_min() * 60``) unless ``safe_clock_s`` is given.
 
+Behaviours of the real pump it models (shared/docs/PROTOCOLS.md): a RAT in
+other units while the plunger moves answers ``?NA`` and keeps the old rate;
+``SAF n`` is accepted safe-framed in either mode and answered in the new
+mode's framing (safe for n > 0, basic for SAF 0); at power-on (start, and
+:meth:`NE1000Emulator.power_cycle`) the first command is answered with alarm
+``R`` and not executed; a volume target (VOL v, v > 0) stops the plunger when
+reached, VOL 0 means none; DIA resets the dispensed counters.
+
 Emulator choices where the protocol facts are silent (see
-docs/protocols_ne1000.md): replies are framed like the request that caused
-them; an alarm is reported once, in reply to the next valid request, which is
-then not executed; invalid safe packets addressed to us get ``?COM``; DIA and
-DIR answer ``?NA`` while the plunger moves; RAT 0 and rates above
-``max_speed_mm_min`` times the plunger area answer ``?OOR``.
+docs/protocols_ne1000.md): other replies are framed like the request that
+caused them (a basic-mode pump accepts safe packets too); an alarm is reported
+once, in reply to the next valid request, which is then not executed; invalid
+safe packets addressed to us get ``?COM``; DIA and DIR answer ``?NA`` while
+the plunger moves; RAT 0 and rates above ``max_speed_mm_min`` times the
+plunger area answer ``?OOR``; a power cycle clears the dispensed counters and
+keeps the settings and the safe mode (non-volatile memory).
 
 Usage::
 
@@ -76,6 +86,10 @@ class NE1000Emulator:
         max_speed_mm_min: plunger speed limit; max rate = speed * plunger area.
         seed: seed for the fault injector's random bytes.
         link_dir: directory for the port symlink (default: a new temp dir).
+        power_on_alarm: answer the first command with alarm R (a pump just switched on).
+        safe_s: safe mode n the pump starts in (kept in its non-volatile memory).
+        volume_target_ml: a VOL target left on the pump (mL, 0 = none).
+        infused_ml: the dispensed counter at start (mL).
     """
 
     def __init__(
@@ -90,6 +104,10 @@ class NE1000Emulator:
         max_speed_mm_min: float = 45.0,
         seed: int = 0,
         link_dir: str | None = None,
+        power_on_alarm: bool = True,
+        safe_s: int = 0,
+        volume_target_ml: float = 0.0,
+        infused_ml: float = 0.0,
     ):
         self.address = address
         self._now_min = now_min or (lambda: time.monotonic() / 60.0)
@@ -108,12 +126,13 @@ class NE1000Emulator:
         self.rate_value, self.rate_units = "0.000", "MH"
         self.running = False
         self.direction = "INF"
-        self.infused_ml = 0.0
+        self.infused_ml = float(infused_ml)
         self.withdrawn_ml = 0.0
         self.volume_units = "ML"
-        self.target_ml = 0.0  # VOL target, 0 = none
-        self.safe_s = 0
-        self.alarm: str | None = None
+        self.target_ml = float(volume_target_ml)  # VOL target, 0 = none
+        self.safe_s = int(safe_s)
+        self.alarm: str | None = "R" if power_on_alarm else None
+        self.not_applicable = 0  #: commands answered ?NA (e.g. a unit change while running)
         self._t_last = self._now_min()
         self._last_valid_s = self._safe_clock_s()
         self._applied = 0.0
@@ -134,7 +153,7 @@ class NE1000Emulator:
         # I/O
         self._master: int | None = None
         self._slave: int | None = None
-        self._decoder = RequestDecoder()
+        self._decoder = RequestDecoder(self.safe_s > 0)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._wake_r, self._wake_w = os.pipe()
@@ -266,6 +285,16 @@ class NE1000Emulator:
             self._raise(code)
         self._fire_on_rate()
 
+    def power_cycle(self) -> None:
+        """Power interrupted and back: the plunger stops, the dispensed counters clear, the next
+        command is answered with alarm R; settings and safe mode are kept (our model)."""
+        with self._lock:
+            self._advance()
+            self.infused_ml = self.withdrawn_ml = 0.0
+            self._raise("R")
+            self._last_valid_s = self._safe_clock_s()
+        self._fire_on_rate()
+
     def set_rate_mismatch(self, factor: float | None) -> None:
         """Apply (and report) ``factor`` x the requested rate from now on; None = exact."""
         with self._lock:
@@ -354,6 +383,7 @@ class NE1000Emulator:
             if not is_representable(args) or not 0.1 <= parse_number(args) <= 80.0:
                 return "?OOR"
             self.diameter_mm = parse_number(args)
+            self.infused_ml = self.withdrawn_ml = 0.0  # a new syringe: the counters restart
             return ""
         if cmd == "DIR":
             if not args:
@@ -375,6 +405,9 @@ class NE1000Emulator:
             ml_min = value / RATE_UNITS[units]
             if value <= 0 or ml_min > self._max_ml_min():
                 return "?OOR"
+            if self.running and units != self.rate_units:  # units cannot change while pumping
+                self.not_applicable += 1
+                return "?NA"
             if self._mismatch is not None:
                 value = value * self._mismatch
                 try:
@@ -446,16 +479,17 @@ class NE1000Emulator:
         else:
             data = self._execute(req)
             reply = Reply(self.address, self._status(), data, safe_framed)
-        if self._pending_safe is not None:
+        if self._pending_safe is not None:  # SAF n: answered in the new mode's framing
             self.safe_s = self._pending_safe
             self._decoder.safe = self.safe_s > 0
             self._last_valid_s = self._safe_clock_s()
+            reply = Reply(reply.address, reply.status, reply.data, self.safe_s > 0)
         return self._mangle(reply.encode(), reply.safe)
 
-    def _handle_bad(self, err: NE1000ProtocolError) -> bytes | None:
-        """An invalid request: safe mode ``?COM``, basic mode ``?``, if it looks addressed to us."""
+    def _handle_bad(self, err: NE1000ProtocolError, safe: bool) -> bytes | None:
+        """An invalid request: a bad safe packet ``?COM``, a bad basic line ``?``, if it looks
+        addressed to us."""
         self.bad_packets += 1
-        safe = self._decoder.safe
         data = err.data[2:] if safe else err.data
         m = len(data) - len(data.lstrip(b"0123456789"))
         digits = data[: min(m, 2)]
@@ -569,11 +603,11 @@ class NE1000Emulator:
                     time.sleep(0.005)
                 with self._lock:
                     if chunk and not self._silent:
-                        for item in self._decoder.feed(chunk):
+                        for item, safe_framed in self._decoder.feed_framed(chunk):
                             if isinstance(item, Request):
-                                out = self._handle(item, self._decoder.safe)
+                                out = self._handle(item, safe_framed)
                             elif isinstance(item, NE1000ProtocolError):
-                                out = None if isinstance(item, GarbageBytes) else self._handle_bad(item)
+                                out = None if isinstance(item, GarbageBytes) else self._handle_bad(item, safe_framed)
                             else:
                                 out = None
                             if out:

@@ -274,17 +274,29 @@ def wire_marker(sample: MarkerSample, marker: str = "bsr") -> MarkerSample:
     return dataclasses.replace(sample, value=value, status=status, quality=bv.quality_from_trend(tr))
 
 
-def wire_rate(rate_mg_min: float, concentration_mg_ml: float = 10.0) -> float:
-    """The rate (mg/min) an NE-1000 applies and reads back for a command, after the 4-digit
-    number format (rate_setting_for_mg_min); 0 when it rounds to 0 (the driver sends STP)."""
-    setting = ne1000.rate_setting_for_mg_min(rate_mg_min, concentration_mg_ml)
+def wire_rate(rate_mg_min: float, concentration_mg_ml: float, units: str) -> float:
+    """The rate (mg/min) an NE-1000 applies and reads back for a command in the pinned rate
+    unit ``units``, after the 4-digit number format; 0 when it rounds to 0 (the driver sends STP)."""
+    setting = ne1000.quantise_rate(ne1000.mg_min_to_ml_min(rate_mg_min, concentration_mg_ml), units)
     return ne1000.ml_min_to_mg_min(setting.ml_per_min, concentration_mg_ml) if setting.ml_per_min > 0 else 0.0
+
+
+def pinned_units_for(bed, u_max_mg_kg_min: float | None = None) -> str:
+    """The rate unit the NE-1000 driver pins for this bed's session (u_max = u_max_mg_kg_min x weight;
+    default the configuration's default)."""
+    if u_max_mg_kg_min is None:
+        from claddaemon.config import Config
+
+        u_max_mg_kg_min = Config().session.u_max_mg_kg_min
+    return ne1000.pinned_rate_units(ne1000.mg_min_to_ml_min(u_max_mg_kg_min * bed.patient.weight,
+                                                            bed.concentration))
 
 
 class FormattedBed(SimBed):
     """A SimBed whose monitor and pump apply the serial protocols' number formatting, no I/O.
 
-    format_marker: samples as wire_marker(marker); format_rate: rates as wire_rate.  Driven
+    format_marker: samples as wire_marker(marker); format_rate: rates as wire_rate in the unit the
+    driver pins (pinned_units_for, the default u_max).  Driven
     through the embedded transport it is what `--transport serial` must reproduce; with one
     of the two switched off it isolates the effect of the other quantisation.
     """
@@ -299,7 +311,9 @@ class FormattedBed(SimBed):
 
     def pump_set_rate(self, rate: float):
         if self.format_rate and math.isfinite(rate) and rate >= 0:
-            rate = wire_rate(rate, self.concentration)
+            units = self.__dict__.get("_pinned_units") or self.__dict__.setdefault("_pinned_units",
+                                                                               pinned_units_for(self))
+            rate = wire_rate(rate, self.concentration, units)
         return super().pump_set_rate(rate)
 
 

@@ -359,6 +359,7 @@ async def rig(safe_mode_s=5, emu_kw=None, open_=True, **kw):
     emu = NE1000Emulator(**emu_kw).start()
     kw.setdefault("timeout_s", 0.25)
     kw.setdefault("reconnect_backoff_s", (0.05, 0.1, 0.2))
+    kw.setdefault("u_max_mg_min", 79.5)  # the nominal patient's (1 mg/kg/min): rate unit UM
     pump = ne.NE1000Pump(emu.port, safe_mode_s=safe_mode_s, **kw)
     try:
         if open_:
@@ -384,12 +385,16 @@ async def test_open_configures_pump(safe):
         assert pump.connected and pump.version == ne.Version("1000", "3.93")
         assert emu.diameter_mm == 14.57 and emu.direction == "INF" and emu.safe_s == safe
         cmds = [(r.command, r.args) for r in emu.requests]
-        assert cmds == [("", ""), ("VER", ""), ("DIR", "INF"), ("DIR", ""), ("DIA", "14.57"), ("DIA", ""),
-                        ("CLD", "INF"), ("CLD", "WDR")] + ([("SAF", "5")] if safe else [])
+        saf = ("SAF", str(safe))
+        assert cmds == [saf, saf, ("VER", ""), ("DIR", "INF"), ("DIR", ""), ("DIA", ""), ("DIA", "14.57"),
+                        ("DIA", ""), ("VOL", "0"), ("VOL", ""), ("CLD", "INF"), ("CLD", "WDR"), ("DIS", ""),
+                        ("RAT", "")]  # SAF twice: the power-on alarm R answered the first
         assert pump.safe_mode_active == bool(safe)
+        assert pump.reply_timeouts == 0  # found at once, in either mode
+        assert [k for k, _ in pump.device_events] == ["pump_power_on_alarm"]
         n = emu.safe_packets
         await pump.status()
-        assert emu.safe_packets == (n + 3 if safe else 0)  # status poll, RAT, DIS all safe-framed
+        assert emu.safe_packets == (n + 3 if safe else n)  # status poll, RAT, DIS all safe-framed
 
 
 @pytest.mark.parametrize("safe", [0, 5])
@@ -412,7 +417,7 @@ async def test_rate_rounding_and_readback():
     async with rig(concentration_mg_ml=20.0) as (emu, pump, _, rates):
         want = 12.3456789
         st_ = await pump.set_rate(want)
-        setting = ne.rate_setting_for_mg_min(want, 20.0)
+        setting = ne.rate_setting_for_mg_min(want, 20.0, pump.rate_units)
         assert pump.last_setting == setting
         assert st_.rate == pytest.approx(setting.ml_per_min * 20.0)
         assert abs(st_.rate - want) <= setting.quantum_ml_per_min * 20.0 / 2 + 1e-12
@@ -753,10 +758,10 @@ async def test_emulator_answers_invalid_packets():
     """Raw bytes straight to the emulator: ?COM for a bad safe packet, ? for a bad basic line."""
     import os
 
-    with NE1000Emulator(safe_clock_s=time.monotonic) as emu:
+    with NE1000Emulator(safe_clock_s=time.monotonic, power_on_alarm=False) as emu:
         fd = os.open(emu.port, os.O_RDWR | os.O_NOCTTY)
         try:
-            dec = ne.ReplyDecoder()
+            dec = ne.ReplyDecoder(safe=None)  # SAF replies come in the new mode's framing
 
             async def ask(data: bytes) -> ne.Reply:
                 os.write(fd, data)
@@ -774,12 +779,13 @@ async def test_emulator_answers_invalid_packets():
 
             os.set_blocking(fd, False)
             assert (await ask(b"0R\r")).error == "?"
-            assert (await ask(b"0SAF5\r")).data == ""
-            dec.safe = True
+            r = await ask(b"0SAF5\r")
+            assert r.data == "" and r.safe
             pkt = bytearray(ne.encode_request(0, "RUN", safe=True))
             pkt[-2] ^= 1
             assert (await ask(bytes(pkt))).error == "?COM"
-            assert (await ask(ne.encode_request(0, "SAF", "0", safe=True))).data == ""
+            r = await ask(ne.encode_request(0, "SAF", "0", safe=True))
+            assert r.data == "" and not r.safe
             assert emu.safe_s == 0 and emu.bad_packets == 2
         finally:
             os.close(fd)

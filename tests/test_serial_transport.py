@@ -70,10 +70,11 @@ def test_wire_marker_is_the_protocols_resolution():
 
 
 def test_wire_rate_is_the_pumps_4_digit_format():
-    assert wire_rate(7.95) == pytest.approx(7.95)  # 795.0 uL/min
-    assert wire_rate(6.123456) == pytest.approx(6.123, abs=1e-12)  # 612.3 uL/min at 10 mg/mL
-    assert abs(wire_rate(6.123456) - 6.123456) <= 0.0003 * 6.123456  # <= 0.03 % (docs/protocols_ne1000.md)
-    assert wire_rate(0.0) == 0.0
+    assert wire_rate(7.95, 10.0, "UM") == pytest.approx(7.95)  # 795.0 uL/min
+    assert wire_rate(6.123456, 10.0, "UM") == pytest.approx(6.123, abs=1e-12)  # 612.3 uL/min at 10 mg/mL
+    assert abs(wire_rate(6.123456, 10.0, "UM") - 6.123456) <= 0.0003 * 6.123456  # <= 0.03 %
+    assert wire_rate(6.123456, 10.0, "MH") == pytest.approx(36.74 / 6, abs=1e-12)  # 36.74 mL/h
+    assert wire_rate(0.0, 10.0, "UM") == 0.0
 
 
 # --------------------------------------------------------------------------- equivalence

@@ -2,7 +2,11 @@
 
 * :mod:`.codec` - framing (basic and safe, CRC-16/XMODEM), the 4-digit number
   format, rate units, reply parsing, streaming decoders; no I/O;
-* :mod:`.driver` - :class:`NE1000Pump`, the :class:`claddaemon.devices.Pump`.
+* :mod:`.link` - :class:`PumpLink`, the serial port and its I/O thread (exchanges,
+  retries, the SAF mode switch, reconnection);
+* :mod:`.dose` - :class:`DeliveredVolume`, the session's monotonic infused volume;
+* :mod:`.driver` - :class:`NE1000Pump`, the :class:`claddaemon.devices.Pump`
+  (configuration, rate commands in the pinned unit, keep-alive).
 
 Everything public is re-exported here, so ``from adapters.ne1000 import X`` works.
 """
@@ -74,6 +78,9 @@ from .codec import (  # noqa: F401
     parse_reply_body,
     parse_request,
     parse_ver,
+    full_precision_floor_ml_min,
+    pinned_rate_units,
+    UNITS_FINEST_FIRST,
     quantise_rate,
     raise_for_reply,
     rate_setting_for_mg_min,
@@ -81,4 +88,6 @@ from .codec import (  # noqa: F401
     reply_fits,
     validate_reply,
 )
-from .driver import NE1000Pump  # noqa: F401
+from .dose import DeliveredVolume  # noqa: F401
+from .driver import DEFAULT_U_MAX_MG_MIN, NE1000Pump, choose_units  # noqa: F401
+from .link import PumpLink  # noqa: F401

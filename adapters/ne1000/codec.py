@@ -17,6 +17,7 @@ controller's rates in mg/min, volumes in mL, diameters in mm.
 from __future__ import annotations
 
 import binascii
+import collections
 import dataclasses
 import math
 import re
@@ -335,6 +336,35 @@ def rate_setting_for_mg_min(rate_mg_min: float, concentration_mg_ml: float = 10.
                             units: str | None = None) -> RateSetting:
     """The RAT setting for a drug rate (mg/min) at a concentration (mg/mL); see quantise_rate."""
     return quantise_rate(mg_min_to_ml_min(rate_mg_min, concentration_mg_ml), units)
+
+
+#: Units from the finest to the coarsest step at small rates (largest factor first).
+UNITS_FINEST_FIRST = tuple(sorted(RATE_UNITS, key=RATE_UNITS.get, reverse=True))  # UH, UM, MH, MM
+
+
+def pinned_rate_units(u_max_ml_min: float) -> str:
+    """The one RAT unit for a whole infusion whose range holds every rate in [0, u_max].
+
+    The pump refuses a unit change while it is running (PROTOCOLS.md, manual
+    #1200-03 §5.4.1), so one unit must serve from the smallest rate to u_max.
+    Every unit whose 4-digit range holds u_max (u_max x factor <= 9999) represents
+    each rate whose value in the unit is >= 1 with <= 0.05 % rounding (1 in 2000 of the value);
+    below a value of 1.000 in the unit the step stays 0.001, so the unit with
+    the largest factor keeps that 0.05 % bound down to the lowest rate: it is
+    chosen (UH, then UM, MH, MM).  Raises ValueError if u_max is not positive
+    or exceeds 9999 mL/min.
+    """
+    if not (math.isfinite(u_max_ml_min) and u_max_ml_min > 0):
+        raise ValueError(f"u_max must be a positive finite rate in mL/min, got {u_max_ml_min!r}")
+    for units in UNITS_FINEST_FIRST:
+        if u_max_ml_min * RATE_UNITS[units] <= MAX_NUMBER:
+            return units
+    raise ValueError(f"u_max {u_max_ml_min!r} mL/min exceeds the pump's 4-digit range in every unit")
+
+
+def full_precision_floor_ml_min(units: str) -> float:
+    """Lowest rate (mL/min) still set with <= 0.05 % rounding in ``units`` (value 1.000)."""
+    return 1.0 / RATE_UNITS[units]
 
 
 def format_diameter(mm: float) -> str:
@@ -760,22 +790,41 @@ class ReplyDecoder:
     has been quiet (time-out) to report a pending partial frame.
     """
 
-    def __init__(self, safe: bool = False):
+    def __init__(self, safe: bool | None = False):
         self._buf = bytearray()
-        self._safe = bool(safe)
+        self._safe = None if safe is None else bool(safe)
+        #: malformed input seen, by typed reason (the NE1000ProtocolError subclass name)
+        self.counts: collections.Counter[str] = collections.Counter()
 
     @property
-    def safe(self) -> bool:
+    def safe(self) -> bool | None:
+        """True safe framing, False basic, None either (told apart per frame, see _framing)."""
         return self._safe
 
     @safe.setter
-    def safe(self, value: bool) -> None:
-        self._safe = bool(value)
+    def safe(self, value: bool | None) -> None:
+        self._safe = None if value is None else bool(value)
         self._buf.clear()
 
     def reset(self) -> None:
         """Drop buffered bytes."""
         self._buf.clear()
+
+    def _framing(self, final: bool) -> bool | None:
+        """The framing to scan with; None = wait for more bytes.
+
+        With ``safe=None`` the byte after the first STX decides (our choice): a basic
+        reply starts with its 2-digit address (0x30-0x39), a safe packet with its
+        length byte, 7..47 for any reply shorter than 44 data bytes.
+        """
+        if self._safe is not None:
+            return self._safe
+        i = self._buf.find(STX)
+        if i < 0:
+            return False
+        if i + 1 >= len(self._buf):
+            return None if not final else False
+        return not (0x30 <= self._buf[i + 1] <= 0x39)
 
     @property
     def pending(self) -> int:
@@ -792,7 +841,10 @@ class ReplyDecoder:
         return self._decode(final=True)
 
     def _decode(self, final: bool) -> list[Decoded]:
-        if self._safe:
+        safe = self._framing(final)
+        if safe is None:
+            return []
+        if safe:
             items, used = _scan_safe(self._buf, MIN_REPLY_DATA, final)
         else:
             items, used = _scan_basic_replies(self._buf, final)
@@ -806,11 +858,14 @@ class ReplyDecoder:
         for item in items:
             if isinstance(item, tuple):
                 try:
-                    out.append(parse_reply_body(item[1], self._safe))
+                    out.append(parse_reply_body(item[1], safe))
                 except NE1000ProtocolError as e:
                     out.append(e)
             else:
                 out.append(item)
+        for item in out:
+            if isinstance(item, NE1000ProtocolError):
+                self.counts[type(item).__name__] += 1
         return out
 
 
@@ -818,9 +873,12 @@ class RequestDecoder:
     """Streaming request decoder (the pump's side): basic ``...\\r`` lines or safe packets.
 
     In safe mode only safe packets count and stray bytes are reported as
-    garbage; in basic mode a control byte (STX/ETX/...) discards the partial
-    line (our choice: a basic-mode pump ignores stray safe packets).  Returns
-    :class:`Request` or :class:`NE1000ProtocolError` instances, never raises.
+    garbage.  In basic mode a safe packet is accepted too (nesp-lib sends
+    ``SAF n`` safe-framed to a pump in either mode): an STX followed by a
+    byte below 0x20 (a length byte) starts one (our choice); any other control
+    byte discards the partial line before it.  :meth:`feed` returns
+    :class:`Request` or :class:`NE1000ProtocolError` instances,
+    :meth:`feed_framed` the same paired with "came safe-framed"; never raises.
     """
 
     def __init__(self, safe: bool = False):
@@ -837,44 +895,65 @@ class RequestDecoder:
         self._buf.clear()
 
     def feed(self, chunk: bytes) -> list[Union[Request, NE1000ProtocolError]]:
+        return [item for item, _ in self.feed_framed(chunk)]
+
+    def feed_framed(self, chunk: bytes) -> list[tuple[Union[Request, NE1000ProtocolError], bool]]:
         self._buf += chunk
-        out: list = []
         if self._safe:
             items, used = _scan_safe(self._buf, MIN_REQUEST_DATA, final=False)
             del self._buf[:used]
-            for item in items:
-                if isinstance(item, tuple):
-                    try:
-                        out.append(parse_request(item[1]))
-                    except NE1000ProtocolError as e:
-                        out.append(e)
-                else:
-                    out.append(item)
-            return out
+            return [(self._parse(item), True) for item in items]
+        out: list = []
+        buf = self._buf
         while True:
-            j = self._buf.find(CR)
+            i, j = buf.find(STX), buf.find(CR)
+            if i >= 0 and (j < 0 or i < j):
+                if i + 1 >= len(buf):
+                    break  # wait for the byte after STX
+                if buf[i + 1] < 0x20:  # a safe packet in basic mode
+                    kind, end = _check_safe(buf, i, MIN_REQUEST_DATA)
+                    if kind == "incomplete" and len(buf) - i <= 255:
+                        if i:
+                            out.append((GarbageBytes("partial request line before a safe packet", bytes(buf[:i])), False))
+                            del buf[:i]
+                        break
+                    if i:
+                        out.append((GarbageBytes("partial request line before a safe packet", bytes(buf[:i])), False))
+                    if kind == "ok":
+                        out.append((self._parse(("frame", bytes(buf[i + 2 : end - 3]))), True))
+                        del buf[:end]
+                    else:
+                        cls, msg = _SAFE_JUNK[kind]
+                        out.append((cls(msg, bytes(buf[i : max(end, i + 2)])), True))
+                        del buf[: i + 1]
+                    continue
             if j < 0:
                 break
-            line = bytes(self._buf[:j])
-            del self._buf[: j + 1]
+            line = bytes(buf[:j])
+            del buf[: j + 1]
             # a control byte discards everything before it
             cut = max((k for k, b in enumerate(line) if b < 0x20 or b > 0x7E), default=-1)
             if cut >= 0:
-                out.append(GarbageBytes("control bytes in a request line", line[: cut + 1]))
+                out.append((GarbageBytes("control bytes in a request line", line[: cut + 1]), False))
                 line = line[cut + 1 :]
             if not line:
                 continue
-            try:
-                out.append(parse_request(line))
-            except NE1000ProtocolError as e:
-                out.append(e)
-        if len(self._buf) > MAX_REQUEST_LINE:
-            out.append(GarbageBytes("over-long request line", bytes(self._buf)))
-            self._buf.clear()
+            out.append((self._parse(("frame", line)), False))
+        if len(buf) > MAX_REQUEST_LINE and (STX not in buf or len(buf) > 256 + MAX_REQUEST_LINE):
+            out.append((GarbageBytes("over-long request line", bytes(buf)), False))
+            buf.clear()
         return out
 
+    @staticmethod
+    def _parse(item):
+        if not isinstance(item, tuple):
+            return item
+        try:
+            return parse_request(item[1])
+        except NE1000ProtocolError as e:
+            return e
 
-# reply kinds a command expects (used to discard stale replies after a time-out)
+
 # reply kinds a command expects (used to discard stale replies after a time-out)
 EXPECT_ACK = "ack"
 EXPECT_RATE = "rate"
