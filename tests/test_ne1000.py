@@ -813,3 +813,419 @@ async def test_driver_with_pinned_units():
     async with rig(rate_units="MH") as (emu, pump, _, _):
         assert (await pump.set_rate(7.95)).rate == pytest.approx(7.95)
         assert (emu.rate_value, emu.rate_units) == ("47.70", "MH")
+
+
+# ---------------------------------------------------------------------------
+# conformance: literal bytes from the fact sheet (shared/docs/PROTOCOLS.md), not from our encoder
+# ---------------------------------------------------------------------------
+# Basic mode: request "<addr><CMD><args>\r", reply STX "<2-digit addr><status><data>" ETX.
+# Safe mode: STX, len(data) + 4, data, CRC-16/XMODEM big-endian, ETX.  The CRC bytes below were
+# computed once with a bitwise CRC-16 (poly 0x1021, init 0) written for the purpose, checked
+# against the manual's own example packet (0x02 0x08 "SAF0" 0x55 0x43 0x03), and pasted.
+
+MANUAL_SAF0 = b"\x02\x08SAF0\x55\x43\x03"  # NE-1000 manual #1200-01 §10.2.2, verbatim
+
+BASIC = {  # request -> reply, a stopped pump at address 0 (VER 3.93, 0.000 mL dispensed)
+    "status": (b"0\r", b"\x0200S\x03"),
+    "VER": (b"0VER\r", b"\x0200SNE1000V3.93\x03"),
+    "RAT": (b"0RAT795.0UM\r", b"\x0200S\x03"),
+    "RUN": (b"0RUN\r", b"\x0200I\x03"),
+    "RAT?": (b"0RAT\r", b"\x0200I795.0UM\x03"),
+    "DIS": (b"0DIS\r", b"\x0200II0.000W0.000ML\x03"),
+    "STP": (b"0STP\r", b"\x0200S\x03"),
+}
+SAFE = {
+    "status": (b"\x02\x05" b"0" b"6S\x03", b"\x02\x0700S\xaa\xa6\x03"),
+    "VER": (b"\x02\x080VERH\t\x03", b"\x02\x1200SNE1000V3.93L*\x03"),
+    "RAT": (b"\x02\x0f0RAT795.0UM\x87>\x03", b"\x02\x0700S\xaa\xa6\x03"),
+    "RUN": (b"\x02\x080RUND\x07\x03", b"\x02\x0700I\x19\xdd\x03"),
+    "RAT?": (b"\x02\x080RAT8\xcb\x03", b"\x02\x0e00I795.0UM\xc6\xcc\x03"),
+    "DIS": (b"\x02\x080DIS0F\x03", b"\x02\x1500II0.000W0.000MLK\x0c\x03"),
+    "STP": (b"\x02\x080STP\xb3\xf9\x03", b"\x02\x0700S\xaa\xa6\x03"),
+}
+SAF5_SAFE = b"\x02\t0SAF5\t\x08\x03"
+SAF0_SAFE = b"\x02\t0SAF0Y\xad\x03"
+ALARM_R_SAFE = b"\x02\t00A?Re\x86\x03"
+ALARM_R_BASIC = b"\x0200A?R\x03"
+ACK_SAFE, ACK_BASIC = b"\x02\x0700S\xaa\xa6\x03", b"\x0200S\x03"
+
+
+class RawLine:
+    """The test's end of an emulator's pty: literal bytes out, bytes in until a frame is complete."""
+
+    def __init__(self, port: str):
+        import os
+
+        self.os = os
+        self.fd = os.open(port, os.O_RDWR | os.O_NOCTTY)
+        import termios
+        import tty
+
+        tty.setraw(self.fd)
+        termios.tcflush(self.fd, termios.TCIOFLUSH)
+
+    def ask(self, data: bytes, expect_len: int, timeout: float = 5.0) -> bytes:
+        import select
+
+        self.os.write(self.fd, data)
+        got = b""
+        t_end = time.monotonic() + timeout
+        while len(got) < expect_len and time.monotonic() < t_end:
+            r, _, _ = select.select([self.fd], [], [], 0.05)
+            if r:
+                got += self.os.read(self.fd, 256)
+        return got
+
+    def close(self):
+        self.os.close(self.fd)
+
+
+@contextlib.contextmanager
+def raw_emulator(**kw):
+    kw.setdefault("power_on_alarm", False)
+    clock = Clock()
+    with NE1000Emulator(now_min=clock, safe_clock_s=time.monotonic, **kw) as emu:
+        line = RawLine(emu.port)
+        try:
+            yield emu, line
+        finally:
+            line.close()
+
+
+@pytest.mark.parametrize("framing", ["basic", "safe"])
+def test_conformance_exchanges_literal_bytes(framing):
+    table = BASIC if framing == "basic" else SAFE
+    with raw_emulator(safe_s=5 if framing == "safe" else 0) as (emu, line):
+        for what in ("status", "VER", "RAT", "RUN", "RAT?", "DIS", "STP"):
+            req, want = table[what]
+            assert line.ask(req, len(want)) == want, what
+        assert emu.bad_packets == 0 and emu.safe_packets == (7 if framing == "safe" else 0)
+
+
+def test_conformance_manual_saf0_packet():
+    assert ne.encode_safe_packet(b"SAF0") == MANUAL_SAF0  # our encoder agrees with the manual
+    assert ne.crc16_xmodem(b"SAF0") == 0x5543
+
+
+def test_conformance_saf_switch_both_ways():
+    """SAF n is sent safe-framed; the reply comes in the new mode's framing (PROTOCOLS.md)."""
+    with raw_emulator() as (emu, line):
+        assert line.ask(SAF5_SAFE, len(ACK_SAFE)) == ACK_SAFE  # basic -> safe: safe reply
+        assert emu.safe_s == 5
+        assert line.ask(SAFE["status"][0], len(ACK_SAFE)) == ACK_SAFE
+        assert line.ask(SAF0_SAFE, len(ACK_BASIC)) == ACK_BASIC  # safe -> basic: basic reply
+        assert emu.safe_s == 0
+        assert line.ask(b"0\r", len(ACK_BASIC)) == ACK_BASIC
+        assert line.ask(SAF5_SAFE, len(ACK_SAFE)) == ACK_SAFE
+        assert line.ask(MANUAL_SAF0, len(ACK_BASIC)) == ACK_BASIC  # the manual's packet, no address
+        assert emu.safe_s == 0
+
+
+def test_conformance_unit_change_while_running_is_refused():
+    with raw_emulator() as (emu, line):
+        for req, want in [(b"0RAT10.00MH\r", b"\x0200S\x03"), (b"0RUN\r", b"\x0200I\x03"),
+                          (b"0RAT12.00MH\r", b"\x0200I\x03"),  # same units: applied at once
+                          (b"0RAT795.0UM\r", b"\x0200I?NA\x03"),  # other units while running: ?NA
+                          (b"0RAT\r", b"\x0200I12.00MH\x03"),  # ... and the old rate stays
+                          (b"0STP\r", b"\x0200S\x03"),
+                          (b"0RAT795.0UM\r", b"\x0200S\x03"),  # stopped: the unit may change
+                          (b"0RAT\r", b"\x0200S795.0UM\x03")]:
+            assert line.ask(req, len(want)) == want, req
+        assert emu.not_applicable == 1
+
+
+@pytest.mark.parametrize("safe", [0, 5])
+def test_conformance_power_on_alarm_r_then_resend(safe):
+    with raw_emulator(power_on_alarm=True, safe_s=safe) as (emu, line):
+        req, ok = SAFE["VER"] if safe else BASIC["VER"]
+        alarm = ALARM_R_SAFE if safe else ALARM_R_BASIC
+        assert line.ask(req, len(alarm)) == alarm  # the first command: alarm R, not executed
+        assert line.ask(req, len(ok)) == ok  # re-sent once: answered
+        assert emu.alarm is None
+
+
+def test_conformance_volume_target_stops_the_pump_and_vol0_clears_it():
+    with raw_emulator() as (emu, line):
+        clock = emu._now_min
+        for req, want in [(b"0VOL0.100\r", b"\x0200S\x03"), (b"0RAT6.000MM\r", b"\x0200S\x03"),
+                          (b"0RUN\r", b"\x0200I\x03")]:
+            assert line.ask(req, len(want)) == want, req
+        clock.t = 1.0  # 6 mL/min for 1 min >> the 0.1 mL target
+        assert line.ask(b"0\r", 6) == b"\x0200S\x03"  # stopped at the target
+        assert line.ask(b"0DIS\r", 22) == b"\x0200SI0.100W0.000ML\x03"
+        assert line.ask(b"0VOL0\r", 6) == b"\x0200S\x03"
+        assert line.ask(b"0VOL\r", 14) == b"\x0200S0.000ML\x03"
+        assert line.ask(b"0RUN\r", 6) == b"\x0200I\x03"
+        clock.t = 2.0
+        assert line.ask(b"0\r", 6) == b"\x0200I\x03"  # no target: runs on
+
+
+def test_conformance_dia_resets_the_dispensed_counter():
+    with raw_emulator() as (emu, line):
+        clock = emu._now_min
+        for req, want in [(b"0RAT6.000MM\r", b"\x0200S\x03"), (b"0RUN\r", b"\x0200I\x03")]:
+            assert line.ask(req, len(want)) == want
+        clock.t = 0.5
+        assert line.ask(b"0STP\r", 6) == b"\x0200S\x03"
+        assert line.ask(b"0DIS\r", 22) == b"\x0200SI3.000W0.000ML\x03"
+        assert line.ask(b"0DIA20.00\r", 6) == b"\x0200S\x03"
+        assert line.ask(b"0DIS\r", 22) == b"\x0200SI0.000W0.000ML\x03"
+
+
+class ScriptedPump:
+    """A pump on a pty that knows only the sheet's literal exchanges: request bytes -> reply bytes.
+
+    ``script`` maps each literal request to its replies (used in turn, the last one repeats).
+    A request not in the script gets no reply and is kept in ``unknown``.
+    """
+
+    def __init__(self, script: dict[bytes, list[bytes]]):
+        import os
+        import tempfile
+        import threading
+        import tty
+
+        self.script = {k: list(v) for k, v in script.items()}
+        self.seen: list[bytes] = []
+        self.unknown: list[bytes] = []
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.master)
+        tty.setraw(self.slave)
+        self.port = os.path.join(tempfile.mkdtemp(prefix="ne1000-script-"), "tty")
+        os.symlink(os.ttyname(self.slave), self.port)
+        self._buf = b""
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _take(self) -> bytes | None:
+        """One complete request from the buffer (basic line or safe packet), else None."""
+        b = self._buf
+        if not b:
+            return None
+        if b[0] == 0x02:
+            if len(b) < 2 or len(b) < b[1] + 1:
+                return None
+            n = b[1] + 1
+        else:
+            i = b.find(b"\r")
+            if i < 0:
+                return None
+            n = i + 1
+        self._buf = b[n:]
+        return b[:n]
+
+    def _run(self):
+        import os
+        import select
+
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.02)
+            if not r:
+                continue
+            try:
+                self._buf += os.read(self.master, 256)
+            except OSError:
+                continue
+            while (req := self._take()) is not None:
+                self.seen.append(req)
+                replies = self.script.get(req)
+                if not replies:
+                    self.unknown.append(req)
+                    continue
+                os.write(self.master, replies.pop(0) if len(replies) > 1 else replies[0])
+
+    def close(self):
+        import os
+        import shutil
+
+        self._stop.set()
+        self._t.join(2)
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        shutil.rmtree(os.path.dirname(self.port), ignore_errors=True)
+
+
+@arun
+async def test_conformance_driver_speaks_the_sheets_bytes():
+    """open() in safe mode from a just-powered basic-mode pump, one infusion, stop, close: every byte
+    the driver writes is a literal from the sheet, and the replies are the sheet's literals."""
+    p = ScriptedPump({
+        SAF5_SAFE: [ALARM_R_BASIC, ACK_SAFE],  # power-on alarm R (not executed), then safe mode
+        SAFE["VER"][0]: [SAFE["VER"][1]],
+        b"\x02\x0b0DIRINF\x91\x86\x03": [ACK_SAFE],
+        b"\x02\x080DIR g\x03": [b"\x02\n00SINFHx\x03"],
+        b"\x02\x080DIA\x025\x03": [b"\x02\x0c00S26.59\"\xe5\x03"],  # = the configured syringe: no DIA set
+        b"\x02\t0VOL0\x11\"\x03": [ACK_SAFE],  # VOL 0 at connect
+        b"\x02\x080VOLT=\x03": [b"\x02\x0e00S0.000ML\xa1\xd4\x03"],
+        b"\x02\x0b0CLDINFF\xae\x03": [ACK_SAFE],
+        b"\x02\x0b0CLDWDR\xa3\xb2\x03": [ACK_SAFE],
+        SAFE["DIS"][0]: [b"\x02\x1500SI0.000W0.000MLo\x1a\x03", SAFE["DIS"][1],
+                         b"\x02\x1500SI0.000W0.000MLo\x1a\x03"],  # at connect, infusing, stopped
+        SAFE["RAT?"][0]: [b"\x02\x0e00S10.00MH\x08\xe4\x03", SAFE["RAT?"][1]],
+        SAFE["RAT"][0]: [ACK_SAFE],  # RAT 795.0UM (7.95 mg/min in the pinned unit)
+        SAFE["RUN"][0]: [SAFE["RUN"][1]],
+        SAFE["STP"][0]: [SAFE["STP"][1]],
+        SAFE["status"][0]: [ACK_SAFE],
+        SAF0_SAFE: [ACK_BASIC],  # leaving safe mode at close: the reply is basic-framed
+    })
+    pump = ne.NE1000Pump(p.port, safe_mode_s=5, timeout_s=0.3, syringe_diameter_mm=26.59, u_max_mg_min=79.5)
+    try:
+        await pump.open()
+        assert pump.safe_mode_active and pump.rate_units == "UM" and pump.reply_timeouts == 0
+        assert [k for k, _ in pump.device_events] == ["pump_power_on_alarm"]
+        st_ = await pump.set_rate(7.95)
+        assert st_.running and st_.rate == pytest.approx(7.95) and st_.alarm is None
+        st_ = await pump.stop()
+        assert not st_.running
+        await pump.close()
+        assert p.unknown == []
+        assert p.seen[:2] == [SAF5_SAFE, SAF5_SAFE] and p.seen[-1] == SAF0_SAFE
+        assert b"\x02\t0VOL0\x11\"\x03" in p.seen
+    finally:
+        await pump.close()
+        p.close()
+
+
+@arun
+async def test_driver_never_changes_units_while_running():
+    """A pump found infusing in other units: stopped, set, restarted (recorded); and a pump whose
+    units changed behind the driver's back answers ?NA once and is handled the same way."""
+    emu_kw = {"power_on_alarm": True}
+    async with rig(emu_kw=emu_kw, open_=False) as (emu, pump, _, rates):
+        emu.rate_value, emu.rate_units, emu.running = "120.0", "MH", True  # left infusing at 2 mL/min
+        emu._update_applied()
+        await pump.open()
+        st_ = await pump.set_rate(7.95)
+        assert (emu.rate_value, emu.rate_units) == ("795.0", "UM") and emu.running and st_.running
+        assert emu.not_applicable == 0  # never asked a running pump to change units
+        assert [k for k, _ in pump.device_events] == ["pump_power_on_alarm", "pump_units_changed"]
+        assert [r.command for r in emu.requests[-5:]] == ["STP", "RAT", "RUN", "RAT", "DIS"]
+        with emu._lock:  # someone changes the unit on the keypad while it runs
+            emu.rate_value, emu.rate_units = "47.70", "MH"
+        st_ = await pump.set_rate(8.0)
+        assert emu.not_applicable == 1 and (emu.rate_value, emu.rate_units) == ("800.0", "UM")
+        assert st_.rate == pytest.approx(8.0) and pump.device_events[-1][0] == "pump_units_changed"
+
+
+@arun
+async def test_pinned_unit_from_u_max_and_out_of_range():
+    async with rig(u_max_mg_min=150.0) as (emu, pump, _, _):  # 15 mL/min: UM would need 15000
+        assert pump.rate_units == "MH" and "MH" in pump.units_reason
+        await pump.set_rate(150.0)
+        assert (emu.rate_value, emu.rate_units) == ("900.0", "MH")
+        await pump.set_rate(0.05)  # every rate down to the smallest: same unit
+        assert (emu.rate_value, emu.rate_units) == ("0.300", "MH")
+        with pytest.raises(ne.PumpOutOfRange):
+            await pump.set_rate(2000.0)  # 12000 mL/h: beyond the pinned unit's 4 digits
+    assert ne.pinned_rate_units(7.95) == "UM" and ne.pinned_rate_units(0.1) == "UH"
+    assert ne.pinned_rate_units(15.0) == "MH" and ne.pinned_rate_units(200.0) == "MM"
+    with pytest.raises(ValueError):
+        ne.pinned_rate_units(20000.0)
+    with pytest.raises(ValueError):
+        ne.NE1000Pump("/dev/null", u_max_mg_min=150.0, rate_units="UM")  # 15000 uL/min
+
+
+@given(st.floats(1e-3, 9999.0), st.floats(0.0, 1.0))
+@FAST
+def test_pinned_unit_holds_every_rate_up_to_u_max(u_max_ml, frac):
+    """Every rate in [0, u_max] is representable in the pinned unit, <= 0.05 % off above its floor."""
+    units = ne.pinned_rate_units(u_max_ml)
+    rate = u_max_ml * frac
+    s = ne.quantise_rate(rate, units)
+    assert s.units == units
+    if rate >= ne.full_precision_floor_ml_min(units):
+        assert abs(s.ml_per_min - rate) <= 5e-4 * rate * (1 + 1e-9)
+
+
+def test_delivered_volume_is_monotonic_across_resets():
+    d = ne.DeliveredVolume()
+    d.start(2.0)  # counter at 2 mL when the session starts
+    assert d.ml == 0.0
+    d.observe(5.0)
+    assert d.ml == pytest.approx(3.0)
+    assert d.observe(0.0) and d.ml == pytest.approx(3.0)  # DIA / power cycle reset it
+    d.observe(1.5)
+    assert d.ml == pytest.approx(4.5) and d.resets == 1
+    assert not d.observe(1.5) and d.ml == pytest.approx(4.5)
+
+
+@arun
+async def test_delivered_volume_survives_dia_and_power_cycle():
+    async with rig(reconnect_backoff_s=(0.05,)) as (emu, pump, clock, _):
+        await pump.set_rate(60.0)  # 6 mL/min
+        clock.t = 0.5
+        st_ = await pump.stop()
+        assert st_.volume_ml == pytest.approx(3.0, abs=1e-3)
+        # a new syringe on the pump while the port is away: DIA differs -> sent -> counter reset
+        emu.vanish()
+        await wait_for(lambda: not pump.connected)
+        with emu._lock:
+            emu.diameter_mm = 20.0
+        emu.reappear()
+        await wait_for(lambda: pump.connected)
+        assert emu.diameter_mm == 26.59 and emu.infused_ml == 0.0  # DIA reset the pump's counter
+        st_ = await pump.status()
+        assert st_.volume_ml == pytest.approx(3.0, abs=1e-3) and pump.delivered_mg == pytest.approx(30.0, abs=0.01)
+        assert "pump_counter_reset" in [k for k, _ in pump.device_events]
+        await pump.set_rate(60.0)
+        clock.t = 1.0
+        await pump.status()
+        emu.power_cycle()  # the pump loses power while infusing: stops, counter cleared, alarm R
+        st_ = await pump.status()
+        assert st_.alarm == "R" and not st_.running
+        assert st_.volume_ml == pytest.approx(6.0, abs=2e-3)  # nothing lost, nothing counted twice
+        assert "pump_reset" in [k for k, _ in pump.device_events]
+        st_ = await pump.set_rate(60.0)  # reconfigured; runs again
+        assert st_.running and st_.volume_ml == pytest.approx(6.0, abs=2e-3)
+
+
+# --------------------------------------------------------------------------- resynchronisation
+
+VALID_BASIC_REPLIES = [b"\x0200S\x03", b"\x0200I795.0UM\x03", b"\x0200II0.000W0.000ML\x03",
+                       b"\x0200SNE1000V3.93\x03", b"\x0200A?R\x03", b"\x0200I?NA\x03"]
+VALID_SAFE_REPLIES = [b"\x02\x0700S\xaa\xa6\x03", b"\x02\x0e00I795.0UM\xc6\xcc\x03",
+                      b"\x02\x1500II0.000W0.000MLK\x0c\x03", b"\x02\x1200SNE1000V3.93L*\x03",
+                      b"\x02\t00A?Re\x86\x03", b"\x02\n00I?NA!;\x03"]
+
+
+@pytest.mark.parametrize("safe", [False, True])
+def test_random_stream_with_literal_frames_yields_every_frame(safe):
+    import random
+
+    frames = VALID_SAFE_REPLIES if safe else VALID_BASIC_REPLIES
+    rng = random.Random(1234)
+    for trial in range(300):
+        chosen = [rng.choice(frames) for _ in range(rng.randint(1, 6))]
+        stream = b""
+        for f in chosen:
+            noise = bytes(rng.randrange(256) for _ in range(rng.randint(0, 40)))
+            stream += noise + f
+        dec = ne.ReplyDecoder(safe)
+        cuts = sorted(rng.randrange(len(stream) + 1) for _ in range(rng.randint(0, 8)))
+        got = [x for x in decode_all(dec, chunked(stream, cuts)) if isinstance(x, ne.Reply)]
+        want = [ne.decode_reply(f, safe) for f in chosen]
+        # every valid frame comes out, in order; random bytes may add replies of their own only
+        # if they happen to form one (vanishingly rare with a CRC; basic frames have no check)
+        it = iter(got)
+        assert all(any(g == w for g in it) for w in want), (trial, stream)
+
+
+def test_malformed_frames_counted_by_typed_reason():
+    dec = ne.ReplyDecoder(safe=True)
+    bad_crc = b"\x02\x0700S\xaa\xa7\x03"
+    bad_len = b"\x02\x0200S\xaa\xa6\x03"  # length byte below the minimum
+    no_etx = b"\x02\x0700S\xaa\xa6\x04"
+    not_reply = b"\x02\x0912STP\xf8.\x03"  # a well-framed command, not a reply
+    garbage = b"\xff\xfe"
+    stream = garbage + bad_crc + ACK_SAFE + bad_len + ACK_SAFE + no_etx + ACK_SAFE + not_reply + ACK_SAFE
+    out = dec.feed(stream) + dec.flush()
+    assert sum(isinstance(x, ne.Reply) for x in out) == 4
+    c = dec.counts
+    assert c["BadCRC"] == 1 and c["MalformedReply"] == 1 and c["GarbageBytes"] >= 1
+    assert c["MalformedFrame"] >= 2  # bad length byte, no ETX where the length says
+    basic = ne.ReplyDecoder(safe=False)
+    out = basic.feed(b"\x0200S" + b"\x0200S\x03" + b"\x02" + b"9" * 70 + b"\x03" + b"\x0200Q\x03") + basic.flush()
+    assert sum(isinstance(x, ne.Reply) for x in out) == 1
+    assert basic.counts == {"TruncatedFrame": 1, "MalformedFrame": 1, "MalformedReply": 1}
