@@ -8,9 +8,10 @@ Engines:
 A *finding* is any exception other than the documented ones (ValueError from
 the parsers, the codec's typed protocol errors) or a broken invariant:
 
-* ReplyDecoder.feed/flush over any bytes and any chunking returns only Reply
-  or NE1000ProtocolError instances, every Reply is valid reply syntax, and
-  nothing stays buffered after flush();
+* ReplyDecoder.feed/flush over any bytes and any chunking (basic, safe, and
+  either framing) returns only Reply or NE1000ProtocolError instances, every
+  Reply is valid reply syntax, nothing stays buffered after flush(), and its
+  per-reason counts add up to the typed errors it returned;
 * the reply decoder never turns a request (basic or safe framing) into a Reply;
 * RequestDecoder never raises;
 * valid replies survive garbage around them (they come out, in order);
@@ -77,18 +78,24 @@ def split(data: bytes, cuts: bytes) -> list[bytes]:
 
 
 def t_reply_stream(data: bytes, safe: bool, cuts: bytes) -> None:
-    dec = ne.ReplyDecoder(safe)
-    items = []
-    for c in split(data, cuts):
-        items += dec.feed(c)
-    items += dec.flush()
-    for it in items:
-        if isinstance(it, ne.Reply):
-            ne.validate_reply(it.address, it.status, it.data)
-        elif not isinstance(it, ne.NE1000ProtocolError):
-            raise AssertionError(f"decoder yielded {type(it).__name__}")
-    if dec.pending:
-        raise AssertionError("bytes left after flush")
+    for framing in (safe, None):  # the given framing, and either (the SAF reply's decoder)
+        dec = ne.ReplyDecoder(framing)
+        items = []
+        for c in split(data, cuts):
+            items += dec.feed(c)
+        items += dec.flush()
+        errors = 0
+        for it in items:
+            if isinstance(it, ne.Reply):
+                ne.validate_reply(it.address, it.status, it.data)
+            elif isinstance(it, ne.NE1000ProtocolError):
+                errors += 1
+            else:
+                raise AssertionError(f"decoder yielded {type(it).__name__}")
+        if dec.pending:
+            raise AssertionError("bytes left after flush")
+        if sum(dec.counts.values()) != errors:
+            raise AssertionError("malformed-frame counts differ from the typed errors returned")
 
 
 def t_request_stream(data: bytes, safe: bool, cuts: bytes) -> None:
