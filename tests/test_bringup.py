@@ -102,9 +102,10 @@ def test_probe_finds_a_pump_left_in_safe_mode(capsys, pump):
     import serial
 
     with serial.Serial(pump.port, 19200, timeout=0.5) as s:  # a crashed host left it in safe mode
-        s.write(ne.encode_request(0, "SAF", "10"))
-        time.sleep(0.2)
-        s.read(s.in_waiting or 1)
+        for _ in range(2):  # the first command after power-on is answered with alarm R, not executed
+            s.write(ne.encode_request(0, "SAF", "10"))
+            time.sleep(0.2)
+            s.read(s.in_waiting or 1)
     assert pump.safe_s == 10
     code, out = probe(capsys, "--pump-port", pump.port)
     assert code == 0 and "answers in safe framing" in out and "model NE-1000" in out
