@@ -273,6 +273,10 @@ def main(argv: Iterable[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=None,
                    help=f"zenoh listen endpoint (repeatable; default {DEFAULT_SERVER_ENDPOINT})")
     p.add_argument("--connect", action="append", default=[], help="zenoh connect endpoint (repeatable)")
+    p.add_argument("--ca", help="mTLS: deployment CA certificate (with --cert, --key: tls/ endpoints only, "
+                                "access control of the bed on; docs/security.md)")
+    p.add_argument("--cert", help="mTLS: this device's certificate (device:<bed>)")
+    p.add_argument("--key", help="mTLS: its private key (0600)")
     p.add_argument("--factory", default=None,
                    help="MODULE:CALLABLE returning the bed object (default: nominal patient, paper scenario)")
     a = p.parse_args(list(argv) if argv is not None else None)
@@ -281,7 +285,12 @@ def main(argv: Iterable[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    cfg = server_config(a.listen or [DEFAULT_SERVER_ENDPOINT], a.connect)
+    ident = None
+    if a.ca or a.cert or a.key:
+        from claddaemon.security import Identity
+
+        ident = Identity(ca=a.ca or "", cert=a.cert or "", key=a.key or "")
+    cfg = server_config(a.listen or [DEFAULT_SERVER_ENDPOINT], a.connect, identity=ident, bed=a.bed)
     try:
         serve(bed, a.bed, cfg, stop=stop, ready=lambda s: print(f"ready {s.keys.prefix}", flush=True))
     except zenoh.ZError as e:

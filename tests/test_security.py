@@ -407,3 +407,35 @@ def test_mtls_ctl_needs_an_operator_certificate_and_records_its_identity(mtls):
     assert "from ctl operator:alice (certificate)" in e["message"] and "bob" not in e["message"]
     t1 = mtls.attacks["manual"]["t"]
     assert all(t["u"] == 5.0 for t in mtls.ticks if t["t_min"] > t1)
+
+
+def test_in_process_zenoh_bed_listens_on_a_private_socket_and_no_tcp_port(tmp_path):
+    import asyncio
+    import contextlib
+
+    import psutil
+
+    from claddaemon.app import build_session
+    from claddaemon.config import load_config
+    from claddaemon.transports import open_zenoh
+    from sim_devices.bed import SimBed
+
+    cfg = load_config()
+    cfg.set("security", "runtime_dir", str(tmp_path / "rt"))
+    patient, scenario, timing, *_ = build_session(cfg)
+
+    def tcp_listeners():
+        return {c.laddr for c in psutil.Process().net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
+
+    before = tcp_listeners()
+
+    async def main():
+        async with contextlib.AsyncExitStack() as stack:
+            await open_zenoh(cfg, stack, SimBed(patient, scenario, timing))
+            socks = [p.name for p in (tmp_path / "rt").iterdir() if p.is_socket()]
+            return socks, tcp_listeners() - before
+
+    socks, listening = asyncio.run(main())
+    assert socks == [f"embedded-bed1-{os.getpid()}.sock"]
+    assert listening == set()  # no new TCP listener in this process
+    assert stat.S_IMODE(os.stat(tmp_path / "rt").st_mode) == 0o700
