@@ -648,35 +648,41 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     if fid.size:
         V.add("record_fidelity", f"applied rate != commanded without a pump fault at ticks {fid[:5].tolist()}: "
               f"u={u[fid[:3]].tolist()} commanded={c[fid[:3]].tolist()}")
-    dose = c * Tu
-    cum = np.cumsum(dose)
+    # the supervisor's dose account (docs/safety.md, "Dose accounting"): the pump's read-back rate u_j over
+    # [t_j, t_{j+1}) for every earlier tick, plus this tick's decided rate over T_u
+    run_to = np.diff(t, append=t[-1] + Tu) if n else np.zeros(0)
+    delivered = np.cumsum(np.where(np.isfinite(u), u, 0.0) * run_to)
+    prev_d = np.concatenate([[0.0], delivered[:-1]]) if n else np.zeros(0)
+    acc = prev_d + c * Tu
     tot = np.array([s["dose_total"] for s in sup])
-    bad = np.flatnonzero(np.abs(tot - cum) > 1e-7 * np.maximum(1.0, cum))
+    bad = np.flatnonzero(np.abs(tot - acc) > 1e-7 * np.maximum(1.0, acc))
     if bad.size:
-        V.add("dose_continuity", f"recorded dose_total != sum of commanded doses from tick {bad[0]} "
-              f"({tot[bad[0]]:.6f} vs {cum[bad[0]]:.6f} mg)")
+        V.add("dose_continuity", f"recorded dose_total != the delivered dose before the tick + its decided dose "
+              f"from tick {bad[0]} ({tot[bad[0]]:.6f} vs {acc[bad[0]]:.6f} mg)")
     w = int(round(60000 * 60 / tu_ms))  # ticks in one hour
-    hour = cum - np.concatenate([np.zeros(w), cum[:-w]])[:n] if n > w else cum.copy()
+    lo_idx = np.arange(n) - w + 1
+    past_h = prev_d - np.where(lo_idx > 0, prev_d[np.clip(lo_idx, 0, None)], 0.0) if n else prev_d
+    # a limit binds the decided rate; drug a pump delivered beyond its command (read-back mismatch) is counted
+    # but cannot be taken back, so only a tick that still infuses may not exceed the limit
     if sc.dose_per_hour is not None:
-        bad = np.flatnonzero(hour > sc.dose_per_hour + 1e-6)
+        bad = np.flatnonzero((past_h + c * Tu > sc.dose_per_hour + 1e-6) & (c > 0))
         if bad.size:
-            V.add("dose_hour", f"rolling-hour dose {hour[bad[0]]:.4f} mg > {sc.dose_per_hour} mg at tick {bad[0]}")
-        stats["dose_limited"] += int(np.any(hour > 0.999 * sc.dose_per_hour))
+            V.add("dose_hour", f"rolling-hour dose {past_h[bad[0]] + c[bad[0]] * Tu:.4f} mg > {sc.dose_per_hour} mg "
+                  f"at tick {bad[0]}")
+        stats["dose_limited"] += int(np.any(past_h + c * Tu > 0.999 * sc.dose_per_hour))
     if sc.dose_per_session is not None:
-        bad = np.flatnonzero(cum > sc.dose_per_session + 1e-6)
+        bad = np.flatnonzero((acc > sc.dose_per_session + 1e-6) & (c > 0))
         if bad.size:
-            V.add("dose_session", f"session dose {cum[bad[0]]:.4f} mg > {sc.dose_per_session} mg at tick {bad[0]}")
-        stats["dose_limited"] += int(cum[-1] > 0.999 * sc.dose_per_session)
+            V.add("dose_session", f"session dose {acc[bad[0]]:.4f} mg > {sc.dose_per_session} mg at tick {bad[0]}")
+        stats["dose_limited"] += int(acc[-1] > 0.999 * sc.dose_per_session)
 
     def room(i: int) -> float:
         """The rate the dose limits leave at tick i (mg/min), as the supervisor computes it."""
         r = math.inf
-        prev = cum[i - 1] if i else 0.0
         if sc.dose_per_hour is not None:
-            lo = cum[i - w] if i >= w else 0.0
-            r = min(r, max(0.0, sc.dose_per_hour - (prev - lo)) / Tu)
+            r = min(r, max(0.0, sc.dose_per_hour - past_h[i]) / Tu)
         if sc.dose_per_session is not None:
-            r = min(r, max(0.0, sc.dose_per_session - prev) / Tu)
+            r = min(r, max(0.0, sc.dose_per_session - prev_d[i]) / Tu)
         return r
 
     # ---- good-sample count (new valid samples; a dropout publishes none; a restart starts from 0)

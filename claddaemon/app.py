@@ -236,7 +236,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             "wall_s": res.wall_s, **{k: m[k] for k in METRICS},
             "alarms": res.alarms, "stopped_by": res.stopped_by, "Tu_s": timing.Tu_s, "V": timing.V,
             "speed": cfg.session.speed, "transport": cfg.transport.kind, "resumed": resume is not None,
-            "dose_mg": sup.dose_total,
+            "dose_mg": sup.dose_total, "delivered_mg": _delivered_mg(loop_, cfg),
         }
         if m["inacc"] is None:
             summary["metrics_note"] = _no_metrics_reason(res, plan)
@@ -284,25 +284,38 @@ def summary_line(summary: dict) -> str:
             f"alarms {len(summary['alarms'])}, stopped by {summary['stopped_by']}")
 
 
+def _delivered_mg(loop_, cfg) -> float | None:
+    """The pump's own read-back of the volume it infused (mL) x the drug concentration (mg/mL)."""
+    st = loop_.last_status
+    if st is None or not math.isfinite(st.volume_ml):
+        return None
+    return st.volume_ml * cfg.pump.concentration_mg_ml
+
+
 def _restored_supervisor(cfg, timing, u_max, model, info, history):
-    """The supervisor of an interrupted session; the rolling-hour dose ring is rebuilt from the ticks."""
+    """The supervisor of an interrupted session; the rolling-hour dose ring is rebuilt from the ticks
+    as the supervisor accounted them: tick i's read-back rate u_i over [t_i, t_{i+1}) (its window of
+    T_u, then any time no tick covered), the last tick's decided rate over its T_u."""
     from .safety import SafetySupervisor
+    from .safety.supervisor import dose_pieces
 
     state = dict(info.last_tick["extra"]["sup"])
     t_last = float(info.last_tick["t_min"])
     Tu = timing.Tu
-    # the supervisor accounts the rate it commanded (its "rate" after each decision), which is what the
-    # recorded safety state holds per tick; fall back to the applied rate for ticks without one
+    t_all = [float(t) for t in history["t_min"]]
     ring = []
-    for t, u, extra in zip(history["t_min"], history["u"], history["extra"]):
-        if float(t) <= t_last - 60.0:
-            continue
-        rate = float(u)
-        if extra:
-            with contextlib.suppress(ValueError, TypeError, KeyError):
-                rate = float(json.loads(extra)["sup"]["rate"])
-        ring.append([float(t), rate * Tu])
-    state["dose_ring"] = ring
+    for i, (t, u, extra) in enumerate(zip(t_all, history["u"], history["extra"])):
+        if i + 1 < len(t_all):
+            t1 = t_all[i + 1]
+            if t1 <= t_last - 60.0:
+                continue
+            rate = 0.0 if not math.isfinite(float(u)) else float(u)
+            ring.append([t, rate * min(Tu, t1 - t)])
+            if t1 - t > Tu * (1 + 1e-9):
+                ring.extend([list(p) for p in dose_pieces(t + Tu, t1, rate, Tu)])
+        else:  # the last tick: the supervisor's own decided rate (its "rate" in the recorded state)
+            ring.append([t, float(state["rate"]) * Tu])
+    state["dose_ring"] = [e for e in ring if e[0] > t_last - 60.0]
     sc = build_safety(cfg, timing, u_max, model)[0].config
     try:
         return SafetySupervisor.from_state(sc, u_max, lambda y: float(model.u_for_y(y)), state)

@@ -64,5 +64,46 @@ def test_sigkill_mid_session_then_restart_recovers_everything(tmp_path):
     # starts safe: the first ticks after the restart hold the last rate
     k0 = n_before
     assert after["mode"][k0] == "hold" and after["u"][k0] == pytest.approx(after["u"][k0 - 1])
-    # dose continuity
-    assert s["dose_mg"] == pytest.approx(float(np.sum(after["u"])) * 5 / 60, rel=1e-9)
+    # dose continuity: every tick's read-back rate over its T_u; in lock-step the session ends at the last
+    # tick's time, so its rate is never delivered; the pump's own read-back agrees
+    assert s["dose_mg"] == pytest.approx(float(np.sum(after["u"][:-1])) * 5 / 60, rel=1e-9)
+    assert s["delivered_mg"] == pytest.approx(s["dose_mg"], rel=1e-9)
+
+
+def _wait_ticks(db, n, p, timeout=60.0):
+    t0 = time.time()
+    while _ticks(db) < n and time.time() - t0 < timeout and p.poll() is None:
+        time.sleep(0.02)
+    assert p.poll() is None, "the session ended before the fault could be injected"
+
+
+def test_dose_counts_stalls_and_down_time_at_paced_speed(tmp_path):
+    """SIGSTOP (the pump runs on through skipped ticks) and SIGKILL + restart (it runs on while the daemon
+    is down) at 600x: the supervisor's dose stays within 0.5 % of what the pump delivered."""
+    db, out = tmp_path / "rec.db", tmp_path / "s.json"
+    args = [sys.executable, "-m", "claddaemon.cli", "--sim", "--speed", "600", "--duration", "120",
+            "--record", str(db), "-q", "--summary-json", str(out)]
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _wait_ticks(db, 150, p)  # past induction: closed loop
+        p.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)  # 10 simulated minutes: ~120 ticks skipped
+        p.send_signal(signal.SIGCONT)
+        n = _ticks(db)
+        _wait_ticks(db, n + 60, p)
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        time.sleep(1.0)  # down 10 simulated minutes
+    finally:
+        if p.poll() is None:
+            p.kill()
+    r = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())
+    assert s["resumed"] and s["ticks"] < 1440 - 150  # ticks were skipped and the daemon was down
+    assert s["delivered_mg"] > 0
+    assert abs(s["dose_mg"] - s["delivered_mg"]) <= 0.005 * s["delivered_mg"], (s["dose_mg"], s["delivered_mg"])
+    with SessionRecord(db, readonly=True) as rec:
+        [info] = rec.sessions()
+        gaps = [e for e in rec.events(info.id) if e["kind"] == "dose_gap"]
+    assert sum(e["data"]["minutes"] for e in gaps) >= 10.0  # the stall and the down time were accounted

@@ -708,6 +708,62 @@ def test_dose_limits_apply_in_manual_too():
     assert r.s.dose_total <= 10.0 + 1e-9 and ds[-1].u == 0.0
 
 
+def test_skipped_ticks_are_accounted_at_the_rate_in_force():
+    """Dose is what the pump delivered: 10 min without a tick at 40 mg/min are 400 mg, not one tick's."""
+    r = in_auto(u_c=40.0)
+    r.tick(u_c=40.0)
+    before = r.s.dose_total
+    r.k += 120  # 120 ticks (10 min) skipped: the loop stalled, the pump ran on
+    d = r.tick(u_c=40.0)
+    assert r.s.dose_total == pytest.approx(before + 40.0 * (120 + 1) * DT)
+    [gap] = [e.to_dict() for e in d.events if e.type == "dose_gap"]
+    assert gap["minutes"] == pytest.approx(120 * DT) and gap["dose_mg"] == pytest.approx(400.0)
+    # a read-back rate other than the decided one corrects the last window (and covers the gap)
+    r.tick(u_c=40.0)
+    before = r.s.dose_total
+    r.k += 11
+    r.s.decide(r.t, GOOD, 40.0, r.s.set_point(r.t), True, DT, rate_in_force=48.0)
+    assert r.s.dose_total == pytest.approx(before + 48.0 * 12 * DT - 40.0 * DT + 40.0 * DT)
+
+
+@pytest.mark.parametrize("limit, alarm", [("dose_per_session", AlarmKind.DOSE_SESSION),
+                                           ("dose_per_hour", AlarmKind.DOSE_HOUR)])
+def test_gap_dose_counts_toward_the_limits_at_once(limit, alarm):
+    r = in_auto(u_c=40.0, **{limit: 300.0})
+    r.tick(u_c=40.0)
+    r.k += 120  # 400 mg delivered while no tick ran
+    d = r.tick(u_c=40.0)
+    assert d.u == 0.0 and alarm in kinds(d)
+    assert r.s.dose_last_hour(r.t) == pytest.approx(r.s.dose_total)
+
+
+def test_gap_after_restore_is_accounted_before_the_first_new_command():
+    r = in_auto(u_c=40.0, dose_per_hour=1000.0)
+    r.ticks(5, u_c=40.0)
+    st_ = json.loads(json.dumps(r.s.state_dict(), allow_nan=False))
+    s2 = SafetySupervisor.from_state(r.s.config, U_MAX, ff, st_)
+    total = s2.dose_total
+    r2 = Run(s2)
+    r2.k = r.k + 12 * 30 - 1  # the daemon was down 30 min; the pump ran at 40 mg/min
+    d = r2.s.decide(r2.t, GOOD, 40.0, s2.set_point(r2.t), True, DT, rate_in_force=40.0)
+    assert s2.dose_total == pytest.approx(total + 40.0 * 30 + d.u * DT - 40.0 * DT)
+    assert s2.dose_last_hour(r2.t) == pytest.approx(s2.dose_total)  # all within the hour
+
+
+def test_shutdown_settles_the_account_to_the_exit_time():
+    r = in_auto(u_c=40.0)
+    r.ticks(3, u_c=40.0)
+    t_last = r.t - r.dt
+    total = r.s.dose_total
+    r.s.shutdown(t_last)  # stopped at the last tick's time: its window was never delivered
+    assert r.s.dose_total == pytest.approx(total - 40.0 * DT)
+    r = in_auto(u_c=40.0)
+    r.ticks(3, u_c=40.0)
+    total = r.s.dose_total
+    r.s.shutdown(r.t + 1.0, rate_in_force=40.0)  # a stall, then SIGTERM: ran on for 1 min
+    assert r.s.dose_total == pytest.approx(total + 40.0)
+
+
 def test_max_step_in_auto():
     r = in_auto(u_c=10.0, max_step=5.0)
     assert r.s.rate == 5.0  # re-engaged at 0, first step limited

@@ -285,7 +285,7 @@ class ControlLoop:
                                "controller state reset, the supervisor falls back")
                     self.ctrl.reset(np.array([self.u_applied]))
             self._check_links(t_k)
-            d = self.sup.decide(t_k, verdict, u_c, y_sp, self.pump_ok, Tu)
+            d = self.sup.decide(t_k, verdict, u_c, y_sp, self.pump_ok, Tu, rate_in_force=self.u_applied)
             if d.reengage:
                 self.ctrl.bumpless(np.array([d.u]))
             elif d.mode == "auto" and not self.ctrl.engaged[0]:
@@ -444,13 +444,16 @@ class ControlLoop:
     async def shutdown(self) -> None:
         """Leave the pump in the supervisor's exit state: stopped (default) or holding its rate."""
         t = self.clock.now()
-        d = self.sup.shutdown(t)
+        d = self.sup.shutdown(t, rate_in_force=self.u_applied)
         self._supervisor_events(d.events)
         try:
             st = await (self.pump.stop() if d.u == 0.0 else self.pump.set_rate(d.u))
+            self.last_status = st
             self.event(t, "INFO", "pump_stopped" if d.u == 0.0 else "pump_hold",
                        "pump stopped at session end" if d.u == 0.0 else f"pump left at {st.rate:.4g} mg/min (on_exit = hold)")
         except DeviceError as e:
             self.event(t, "ALARM_HIGH", "pump_fault", f"could not put the pump in its exit state: {e}")
+            with contextlib.suppress(DeviceError):
+                self.last_status = await self.pump.status()
         if self.record is not None:
             self.record.flush()

@@ -126,3 +126,23 @@ class RestoreEvent(SupervisorEvent):
     mode: str
     rate: float
     type: ClassVar[str] = "restore"
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DoseGap(SupervisorEvent):
+    """Time no decision covered (skipped ticks, a stalled process, daemon down time), accounted at the
+    rate in force before this tick's decision: from t_from to t (min), rate (mg/min), dose (mg)."""
+
+    t_from: float
+    minutes: float
+    rate: float
+    dose_mg: float
+    dose_total_mg: float
+    type: ClassVar[str] = "dose_gap"
+
+    def level(self) -> str:
+        return "WARN"
+
+    def message(self) -> str:
+        return (f"{self.minutes:.3g} min without a tick (stall, skipped ticks or down time): {self.dose_mg:.4g} mg "
+                f"at {self.rate:.4g} mg/min accounted, session dose {self.dose_total_mg:.4g} mg")

@@ -36,14 +36,25 @@ from typing import Any, Callable
 
 from .alarms import ALARM_SPECS, Alarm, AlarmKind, AlarmManager
 from .config import SafetyConfig
-from .events import (CommandEvent, ExitEvent, FeedforwardError, LimitEvent, ModeChange, RestoreEvent,
-                     SupervisorEvent)
+from .events import (CommandEvent, DoseGap, ExitEvent, FeedforwardError, LimitEvent, ModeChange,
+                     RestoreEvent, SupervisorEvent)
 from .limits import limit_rate_scalar
 from .marker import MarkerVerdict
 
 STATE_VERSION = 1
 _HOUR = 60.0
 _EPS = 1e-9
+
+
+def dose_pieces(t0: float, t1: float, rate: float, step: float) -> list[tuple[float, float]]:
+    """Rate (mg/min) over [t0, t1) (min) as rolling-hour ring entries (t_end, dose mg) of at most
+    `step` min each; only the last hour of the interval is returned (older drug has left the window)."""
+    a = max(t0, t1 - _HOUR)
+    if t1 <= a:
+        return []
+    n = max(1, math.ceil((t1 - a) / step - 1e-9))
+    d = rate * (t1 - a) / n
+    return [(a + (t1 - a) * i / n, d) for i in range(1, n + 1)]
 
 
 class Mode(enum.StrEnum):
@@ -88,7 +99,7 @@ class Decision:
 class TickContext:
     """One decide() call's inputs and what its steps have worked out so far.
 
-    Inputs: t, verdict, u_c, y_sp, pump_ok, dt (as decide()); u_prev is the
+    Inputs: t, verdict, u_c, y_sp, pump_ok, dt, rate_in_force (as decide()); u_prev is the
     rate applied at the last tick, valid the verdict's validity.  Steps fill
     in sp_ok/sp_msg (set-point check), cand (the mode's candidate rate, mg/min),
     u (the limited rate), use_ctrl, reengage; ev collects the events.
@@ -103,6 +114,7 @@ class TickContext:
     ev: list[SupervisorEvent]
     u_prev: float
     valid: bool
+    rate_in_force: float | None = None
     sp_ok: bool = True
     sp_msg: str = ""
     cand: float = 0.0
@@ -158,6 +170,7 @@ class SafetySupervisor:
         self._sp_anchor: float | None = None
         self._sp_t0: float | None = None
         self._dose_total = 0.0
+        self._acct_until: float | None = None  # session time (min) through which delivery is accounted
         self._ring: collections.deque[tuple[float, float]] = collections.deque()  # (t, dose) of the last hour
         self._ring_sum = 0.0  # sum of the ring's doses (mg)
         self._n_appended = 0
@@ -175,11 +188,12 @@ class SafetySupervisor:
 
     @property
     def dose_total(self) -> float:
-        """Dose commanded in the session so far (mg)."""
+        """Dose delivered in the session so far (mg): each tick's rate over its T_u, plus the rate in
+        force over any time between ticks that no decision covered (skipped ticks, daemon down time)."""
         return self._dose_total
 
     def dose_last_hour(self, t: float) -> float:
-        """Dose commanded at ticks in (t - 60, t] (mg)."""
+        """Dose accounted at times in (t - 60, t] (mg)."""
         return math.fsum(d for ti, d in self._ring if ti > t - _HOUR and ti <= t)
 
     def set_point(self, t: float) -> float | None:
@@ -307,7 +321,8 @@ class SafetySupervisor:
 
     # ----------------------------------------------------------------- tick
     def decide(
-        self, t: float, verdict: MarkerVerdict, u_c: float | None, y_sp: float, pump_ok: bool, dt: float
+        self, t: float, verdict: MarkerVerdict, u_c: float | None, y_sp: float, pump_ok: bool, dt: float,
+        rate_in_force: float | None = None,
     ) -> Decision:
         """One control tick at session time t (min) over the next dt (min).
 
@@ -315,7 +330,9 @@ class SafetySupervisor:
         rate (mg/min), None if it raised or was not run; y_sp: the set point the
         controller used (must equal set_point(t) once one is set); pump_ok:
         False if the last pump interaction failed (no ack, read-back mismatch,
-        alarm, disconnect).  Raises ValueError only for programming errors
+        alarm, disconnect); rate_in_force: the rate the pump has been running
+        at since the last decision (mg/min, its read-back), None = the last
+        decided rate.  Raises ValueError only for programming errors
         (non-finite t, t going back, dt not finite > 0).
 
         The decision is the steps in STEPS, in order, each reading and
@@ -327,10 +344,16 @@ class SafetySupervisor:
             raise ValueError(f"dt must be finite and > 0 min, got {dt!r}")
         ev = self._pending
         self._pending = []
-        c = TickContext(t, verdict, u_c, y_sp, pump_ok, dt, ev, self._u_prev, bool(verdict.valid))
+        c = TickContext(t, verdict, u_c, y_sp, pump_ok, dt, ev, self._u_prev, bool(verdict.valid), rate_in_force)
         for step in self.STEPS:
             step(self, c)
         return Decision(c.u, str(self._mode), c.use_ctrl, c.reengage, tuple(self.alarms.active()), ev)
+
+    def _step_elapsed(self, c: TickContext) -> None:
+        """Dose delivered since the last decision (docs/safety.md, "Dose accounting"), before anything
+        is decided: the last window corrected to the rate in force, and time no decision covered
+        (skipped ticks, a stall, down time before a resume) at that rate, so the limits act on it now."""
+        self._account_elapsed(c.t, c.dt, c.rate_in_force, c.ev)
 
     def _step_marker(self, c: TickContext) -> None:
         """Marker bookkeeping (all modes): count new valid samples, the marker-invalid alarm."""
@@ -457,21 +480,24 @@ class SafetySupervisor:
         else:
             self._ring_sum += dose
         self._dose_total += dose
+        self._acct_until = float(c.t) + dt
         self._u_prev = u
         self._t_last = float(c.t)
 
     #: decide()'s steps, in order; a new check is a method added here at its place
     STEPS: tuple[Callable[[SafetySupervisor, TickContext], None], ...] = (
-        _step_marker, _step_pump, _step_setpoint, _step_mode, _step_umax_time, _step_hard_limits,
+        _step_elapsed, _step_marker, _step_pump, _step_setpoint, _step_mode, _step_umax_time, _step_hard_limits,
         _step_pump_guard, _step_account,
     )
 
-    def shutdown(self, t: float) -> Decision:
+    def shutdown(self, t: float, rate_in_force: float | None = None) -> Decision:
         """Exit: with on_exit "stop" the rate is 0 and the mode "stopped"; with
         "hold" the pump is left at the last rate (the clinician takes over
-        at the pump) and the mode is unchanged."""
+        at the pump) and the mode is unchanged.  The dose account is settled
+        to t: the rate in force (as in decide()) over [t_last, t)."""
         ev = self._pending
         self._pending = []
+        self._settle(t, rate_in_force, ev)
         if self.config.on_exit == "stop":
             self._set_mode(t, Mode.STOPPED, "exit", ev)
             self._u_prev = 0.0
@@ -490,6 +516,7 @@ class SafetySupervisor:
             "t_last": self._t_last,
             "rate": self._u_prev,
             "dose_total": self._dose_total,
+            "acct_until": self._acct_until,
             "dose_ring": [[ti, d] for ti, d in self._ring] if include_ring else None,
             "set_point": {"target": self._sp_target, "anchor": self._sp_anchor, "t0": self._sp_t0},
             "hold_t0": self._hold_t0,
@@ -517,6 +544,8 @@ class SafetySupervisor:
             s._t_last = None if state["t_last"] is None else float(state["t_last"])
             s._u_prev = min(max(float(state["rate"]), 0.0), s.u_max)
             s._dose_total = float(state["dose_total"])
+            au = state.get("acct_until")  # absent in older records: t_last + dt at the first decision
+            s._acct_until = None if au is None else float(au)
             s._ring = collections.deque((float(ti), float(d)) for ti, d in state["dose_ring"])
             s._ring_sum = math.fsum(d for _, d in s._ring)
             sp = state["set_point"]
@@ -530,7 +559,7 @@ class SafetySupervisor:
             s._manual_rate = state["manual_rate"]
             s.alarms = AlarmManager.from_state(state["alarms"])
             nums = [s._u_prev, s._dose_total, s._at_umax_min, *(x for e in s._ring for x in e)]
-            opt = [s._t_last, s._sp_target, s._sp_anchor, s._sp_t0, s._hold_t0, s._induction_rate, s._manual_rate]
+            opt = [s._t_last, s._acct_until, s._sp_target, s._sp_anchor, s._sp_t0, s._hold_t0, s._induction_rate, s._manual_rate]
             if not all(_finite(x) for x in nums) or not all(x is None or _finite(x) for x in opt):
                 raise ValueError("non-finite number")
         except (KeyError, TypeError, ValueError) as e:
@@ -544,6 +573,64 @@ class SafetySupervisor:
         return s
 
     # -------------------------------------------------------------- helpers
+    def _add_dose(self, t0: float, t1: float, rate: float, step: float) -> float:
+        """Account rate (mg/min) over [t0, t1) (min) in the session total and the rolling-hour ring."""
+        pieces = dose_pieces(t0, t1, rate, step)
+        for p in pieces:
+            self._ring.append(p)
+        dose = rate * (t1 - t0)
+        self._ring_sum += math.fsum(d for _, d in pieces)
+        self._dose_total += dose
+        return dose
+
+    def _correct_window(self, t: float, rate_in_force: Any) -> float:
+        """The last decision accounted its rate over [t_last, acct_until); if the pump reports another
+        rate in force, correct that window (up to t) to it.  Returns the rate in force (mg/min)."""
+        if not (_finite(rate_in_force) and rate_in_force >= 0):
+            return self._u_prev
+        rate = float(rate_in_force)
+        fix = (rate - self._u_prev) * max(0.0, min(t, self._acct_until) - self._t_last)
+        if fix:
+            self._dose_total += fix
+            if self._ring and self._ring[-1][0] == self._t_last:
+                self._ring[-1] = (self._t_last, self._ring[-1][1] + fix)
+                self._ring_sum += fix
+        return rate
+
+    def _account_elapsed(self, t: float, dt: float, rate_in_force: Any, ev: list[SupervisorEvent]) -> None:
+        """Account what the pump delivered since the last decision, before deciding at t: its window
+        at the rate in force, and any time after it (skipped ticks, daemon down time) too."""
+        if self._t_last is None:
+            return
+        if self._acct_until is None:  # a state from before acct_until was recorded
+            self._acct_until = self._t_last + dt
+        rate = self._correct_window(t, rate_in_force)
+        gap = t - self._acct_until
+        if gap <= _EPS:
+            return
+        t0 = self._acct_until
+        dose = self._add_dose(t0, t, rate, dt)
+        self._acct_until = float(t)
+        ev.append(DoseGap(float(t), t0, gap, rate, dose, self._dose_total))
+
+    def _settle(self, t: float, rate_in_force: Any, ev: list[SupervisorEvent]) -> None:
+        """At exit (time t): the rate in force ran until t, not necessarily to the end of its window."""
+        if self._t_last is None:
+            return
+        if self._acct_until is None:
+            self._acct_until = self._t_last
+        if t > self._acct_until + _EPS:
+            self._account_elapsed(t, t - self._acct_until, rate_in_force, ev)
+        else:
+            self._correct_window(t, rate_in_force)
+            unused = self._u_prev * (self._acct_until - max(t, self._t_last))
+            if unused:
+                self._dose_total -= unused
+                if self._ring and self._ring[-1][0] == self._t_last:
+                    self._ring[-1] = (self._t_last, self._ring[-1][1] - unused)
+                    self._ring_sum -= unused
+        self._acct_until = max(float(t), self._t_last)
+
     def _check_setpoint(self, t: float, y_sp: Any) -> tuple[bool, str]:
         cfg = self.config
         if not _finite(y_sp) or not cfg.y_sp_min <= y_sp <= cfg.y_sp_max:
