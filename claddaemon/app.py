@@ -26,7 +26,8 @@ from .study.metrics import METRICS
 
 log = logging.getLogger("claddaemon")
 
-EXIT_OK, EXIT_CONFIG, EXIT_DEVICE, EXIT_INTERRUPTED = 0, 2, 3, 4  # documented in cli.EXIT_CODES
+# documented in cli.EXIT_CODES; deploy/claddaemon@.service restarts only what resumes (1, 3, a signal)
+EXIT_OK, EXIT_CONFIG, EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_OVERRUN, EXIT_SUMMARY = 0, 2, 3, 4, 5, 6
 
 
 def design_from_config(cfg: Config) -> ControllerDesign:
@@ -138,16 +139,24 @@ def config_from_dict(d: dict) -> Config:
     return cfg
 
 
-async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tuple[int, dict]:
+async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
+                      new_session: bool = False) -> tuple[int, dict]:
     """Run one session; returns (exit code, summary dict).
 
-    With a record that holds an interrupted session (no end: the daemon was
-    killed), that session is resumed: its recorded configuration, controller
-    and safety state, dose so far; the supervisor starts safe (hold within the
-    grace period, else fall-back) and closed loop resumes bumplessly.
+    A session ends once.  With a record whose last session was interrupted
+    (no end: the daemon was killed or crashed), that session is resumed: its
+    recorded configuration, controller and safety state, dose so far; the
+    supervisor starts safe (hold within the grace period, else fall-back) and
+    closed loop resumes bumplessly.  A record whose last session ended
+    (completed, or stopped by the operator / SIGTERM) is refused unless
+    new_session (--new-session) asks for a new one.  Every output path and
+    value is checked before that (ConfigError).
     """
+    from .preflight import check_outputs, check_pace
+
     record = None
     resume = None
+    check_outputs(cfg)
     stack = contextlib.AsyncExitStack()
     async with stack:
         if cfg.output.record:
@@ -159,10 +168,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             except RecordError as e:
                 raise ConfigError(str(e)) from None
             stack.callback(record.close)
-            resume = record.resume_last_session()
-            if resume is not None and resume.last_tick is None:
-                record.abort_session(resume.id, "interrupted before its first tick")
-                resume = None
+            resume = _session_to_resume(record, new_session)
             if resume is not None:
                 out = cfg.output
                 asked = cfg.to_dict()
@@ -171,6 +177,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
                 overridden = resume_overrides(asked, cfg.to_dict())
         patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
         speed = parse_speed(cfg.session.speed)
+        check_pace(cfg, speed, timing.Tu_s)
         clock = Clock(speed)
         telemetry = None
         summary: dict = {}
@@ -186,13 +193,17 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             sup = _restored_supervisor(cfg, timing, u_max, model, resume, history)
             if bed is not None and cfg.transport.kind == "embedded":
                 _replay(bed, history)
-        elif record is not None:
-            record.start_session(cfg.to_dict(), design.label, patient.id, cfg.session.seed)
         if cfg.output.rerun != "off":
             from .telemetry import Telemetry
 
-            telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
+            try:
+                telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
+            except (OSError, ValueError, RuntimeError) as e:
+                raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
+                                  f"{cfg.output.rerun_target!r} (--rerun): {e}") from None
             stack.callback(telemetry.close)
+        if resume is None and record is not None:
+            record.start_session(cfg.to_dict(), design.label, patient.id, cfg.session.seed)
         every = cfg.output.status_every or (120 if math.isinf(speed) else 1)
         status = None if quiet else StatusLine(every)
         loop_ = ControlLoop(plan, ctrl, monitor, pump, u_max, clock, sup, validator, sim_clock, record=record,
@@ -229,6 +240,8 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             current_loop.remove(loop_)
         if res.stopped_by != "completed":
             code = EXIT_INTERRUPTED
+        elif res.overruns:
+            code = EXIT_OVERRUN  # ran to its end, but without every tick: the speed was not held
         m = {k: (v if math.isfinite(v) else None) for k, v in res.metrics().items()}  # JSON null, not NaN
         summary = {
             "controller": design.kind, "design": design.label, "patient": patient.id, "seed": cfg.session.seed,
@@ -237,13 +250,20 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False) -> tup
             "alarms": res.alarms, "stopped_by": res.stopped_by, "Tu_s": timing.Tu_s, "V": timing.V,
             "speed": cfg.session.speed, "transport": cfg.transport.kind, "resumed": resume is not None,
             "dose_mg": sup.dose_total, "delivered_mg": _delivered_mg(loop_, cfg),
+            "achieved_speed": res.ticks_run * timing.Tu_s / res.wall_s if res.wall_s > 0 else None,
         }
         if m["inacc"] is None:
             summary["metrics_note"] = _no_metrics_reason(res, plan)
         if record is not None:
-            record.end_session(summary, status="completed" if code == EXIT_OK else "aborted")
+            record.end_session(summary, status="completed" if res.stopped_by == "completed" else "aborted")
     if cfg.output.summary_json:
-        Path(cfg.output.summary_json).write_text(json.dumps(summary, indent=2, default=float))
+        try:
+            write_private(cfg.output.summary_json, json.dumps(summary, indent=2, default=float))
+        except OSError as e:
+            print(f"claddaemon: the session ended but its summary could not be written to "
+                  f"{cfg.output.summary_json!r} ({e.strerror or e}); it is in the record"
+                  f"{' ' + repr(cfg.output.record) if cfg.output.record else ' (none: no --record)'}", file=sys.stderr)
+            code = EXIT_SUMMARY
     return code, summary
 
 
@@ -282,6 +302,45 @@ def summary_line(summary: dict) -> str:
                 f"u_avg {summary['uavg']:.3f} mg/min")
     return (head + perf + f", dose {summary['dose_mg']:.1f} mg, overruns {summary['overruns']}, "
             f"alarms {len(summary['alarms'])}, stopped by {summary['stopped_by']}")
+def write_private(path: str | Path, text: str) -> None:
+    """Write a file atomically (temporary file + rename), readable by its owner only (0600)."""
+    import os
+    import tempfile
+
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=p.parent if str(p.parent) else ".", prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _session_to_resume(record, new_session: bool):
+    """The record's interrupted session to resume, or None to start a new one; ConfigError if the last
+    session ended (a session ends once: it is never resumed or restarted) and new_session is False."""
+    last = record.sessions()[-1:] or [None]
+    last = last[0]
+    if last is None:
+        return None
+    if last.ended_wall is None:
+        if new_session:
+            raise ConfigError(f"{record.path}: session {last.id} was interrupted (not ended) and resumes when "
+                              "re-run without --new-session; to start another patient use a new --record file")
+        if last.n_ticks == 0:  # nothing was infused: nothing to resume
+            record.abort_session(last.id, "interrupted before its first tick")
+            return None
+        return record.resume_last_session()
+    if last.n_ticks == 0 or new_session:
+        return None
+    when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(last.ended_wall))
+    why = (last.summary or {}).get("stopped_by", last.status)
+    raise ConfigError(f"{record.path}: session {last.id} (patient {last.patient}) ended at {when} ({last.status}, "
+                      f"{why}) and is never resumed or restarted; to start a new session on this record pass "
+                      "--new-session (or use a new --record file)")
 
 
 def _delivered_mg(loop_, cfg) -> float | None:
@@ -361,9 +420,9 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
     raise ConfigError(f"[transport] kind {kind!r}")
 
 
-def main_run(cfg: Config, sim: bool, quiet: bool = False) -> int:
+def main_run(cfg: Config, sim: bool, quiet: bool = False, new_session: bool = False) -> int:
     try:
-        code, summary = asyncio.run(run_session(cfg, sim, quiet))
+        code, summary = asyncio.run(run_session(cfg, sim, quiet, new_session))
     except ConfigError as e:
         print(f"claddaemon: configuration error: {e}", file=sys.stderr)
         return EXIT_CONFIG
@@ -371,4 +430,10 @@ def main_run(cfg: Config, sim: bool, quiet: bool = False) -> int:
         print(f"claddaemon: device error: {e}", file=sys.stderr)
         return EXIT_DEVICE
     print(summary_line(summary))  # also with -q: -q silences the per-tick status lines only
+    if code == EXIT_OVERRUN:
+        ach = summary.get("achieved_speed")
+        print(f"claddaemon: the loop could not hold --speed {summary['speed']}: {summary['overruns']} overruns, "
+              f"{summary['ticks']} of {round(summary['sim_minutes'] * 60 / summary['Tu_s'])} ticks run"
+              f"{f', achieved speed {ach:.4g} x' if ach else ''}; use a lower --speed or 'max' (lock-step)",
+              file=sys.stderr)
     return code

@@ -12,7 +12,13 @@ EXIT_CODES = {
     0: "session completed",
     2: "bad command line, configuration, cohort or scenario (nothing was started)",
     3: "a device was missing or failed in a way the session could not continue",
-    4: "stopped by Ctrl-C / SIGTERM (pump left in its configured exit state)",
+    1: "unexpected error (a bug); an interrupted session on --record resumes when re-run",
+    2: "bad command line, configuration, cohort or scenario, an unusable output path or record, or a record "
+       "whose last session ended (pass --new-session); nothing was started",
+    3: "a device was missing or failed in a way the session could not continue (the session resumes when re-run)",
+    4: "stopped by Ctrl-C / SIGTERM (pump left in its configured exit state; the session has ended)",
+    5: "the session ran to its end, but the loop could not hold --speed (overruns; see the summary)",
+    6: "the session ended, but --summary-json could not be written (the summary is in the record)",
 }
 
 EPILOG = "exit codes:\n" + "\n".join(f"  {c}  {t}" for c, t in EXIT_CODES.items()) + """
@@ -58,6 +64,9 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="PATH",
                    help="SQLite session record (crash-safe, WAL); if it holds an interrupted session "
                         "(the daemon was killed), that session is resumed with its recorded configuration")
+    p.add_argument("--new-session", action="store_true",
+                   help="start a new session on a --record whose last session ended (without it such a record "
+                        "is refused: a session ends once and is never restarted by re-running the command)")
     p.add_argument("--summary-json", metavar="PATH", help="write the session summary as JSON")
     p.add_argument("--capture", metavar="FILE",
                    help="serial transport: write every byte on the pump and monitor links, both "
@@ -135,7 +144,7 @@ def main(argv=None) -> int:
         return 2
     from .app import main_run
 
-    return main_run(cfg, sim=a.sim, quiet=a.quiet)
+    return main_run(cfg, sim=a.sim, quiet=a.quiet, new_session=a.new_session)
 
 
 if __name__ == "__main__":

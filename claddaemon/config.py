@@ -6,8 +6,10 @@ and what is allowed.  See deploy/claddaemon.example.toml for all keys.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -116,6 +118,10 @@ CHOICES = {
 POSITIVE = {("session", "duration_min"), ("session", "Tu_s"), ("session", "u_max_mg_kg_min"),
             ("pump", "concentration_mg_ml"), ("pump", "timeout_s"), ("transport", "pump_baud"),
             ("transport", "monitor_baud"), ("transport", "syringe_diameter_mm"), ("transport", "wait_s")}
+#: upper bounds: beyond them a value cannot work (a seed SQLite cannot store, a schedule too large to allocate)
+MAXIMUM = {("session", "seed"): (2**63 - 1, "the largest seed a session record stores (2**63 - 1)"),
+           ("session", "duration_min"): (10080.0, "7 days (10080 min)")}
+BED_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 NON_NEGATIVE = {("session", "Ty_s"), ("session", "V"), ("session", "seed"), ("controller", "rho"),
                 ("controller", "KI"), ("output", "status_every"), ("transport", "pump_address")}
 
@@ -149,6 +155,11 @@ class Config:
             raise ConfigError(f"{where}: [{section}] {key} = {v!r}; must be > 0")
         if (section, key) in NON_NEGATIVE and not v >= 0:
             raise ConfigError(f"{where}: [{section}] {key} = {v!r}; must be >= 0")
+        if (section, key) in MAXIMUM and not v <= MAXIMUM[section, key][0]:
+            raise ConfigError(f"{where}: [{section}] {key} = {v!r}; at most {MAXIMUM[section, key][1]}")
+        if section == "session" and key == "bed" and not BED_NAME.match(v):
+            raise ConfigError(f"{where}: [session] bed = {v!r}; a bed name is 1-64 letters, digits, '_' or '-' "
+                              "(it is the zenoh key prefix clad/<bed>/)")
         if section == "session" and key == "speed":
             from .loop.clock import parse_speed
 
@@ -179,7 +190,8 @@ def _fault(f, where) -> dict:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(FAULT_KEYS)}")
     if f.get("kind") not in MONITOR_FAULTS + PUMP_FAULTS:
         raise ConfigError(f"{where}: kind {f.get('kind')!r}; allowed: {', '.join(MONITOR_FAULTS + PUMP_FAULTS)}")
-    out = {"kind": f["kind"], "t_start": float(f.get("t_start", 0.0)), "t_end": float(f.get("t_end", math.inf))}
+    out = {"kind": f["kind"], "t_start": _time(f.get("t_start", 0.0), f"{where}: t_start"),
+           "t_end": _time(f.get("t_end", math.inf), f"{where}: t_end", allow_inf=True)}
     if f.get("value") is not None:
         out["value"] = f["value"]
     if not out["t_end"] > out["t_start"] >= 0:
@@ -195,10 +207,21 @@ def _command(c, where) -> dict:
         raise ConfigError(f"{where}: must be a table {{t, kind, value}}")
     if c["kind"] not in COMMAND_KINDS:
         raise ConfigError(f"{where}: kind {c['kind']!r}; allowed: {', '.join(COMMAND_KINDS)}")
-    t = float(c["t"])
-    if not (t >= 0 and math.isfinite(t)):
-        raise ConfigError(f"{where}: t = {c['t']!r} must be a time >= 0 (min)")
+    t = _time(c["t"], f"{where}: t")
     return {"t": t, "kind": c["kind"], "value": c.get("value")}
+
+
+def _time(v, where: str, allow_inf: bool = False) -> float:
+    """A session time (min): a number >= 0, finite unless allow_inf."""
+    try:
+        if isinstance(v, bool):
+            raise TypeError
+        t = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where} = {v!r}: expected a time in min (a number >= 0)") from None
+    if not (t >= 0 and (math.isfinite(t) or allow_inf)):
+        raise ConfigError(f"{where} = {v!r}: must be a time >= 0 (min)")
+    return t
 
 
 def _coerce(value, default, where):
@@ -209,11 +232,15 @@ def _coerce(value, default, where):
     if isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             raise ConfigError(f"{where} = {value!r}: expected an integer")
+        if isinstance(value, int):
+            return value
+        with contextlib.suppress(ValueError):
+            return int(str(value).strip())
         try:
             f = float(value)
         except ValueError:
             raise ConfigError(f"{where} = {value!r}: expected an integer") from None
-        if not f.is_integer():
+        if not (math.isfinite(f) and f.is_integer()):
             raise ConfigError(f"{where} = {value!r}: expected an integer")
         return int(f)
     if isinstance(default, float):

@@ -107,7 +107,7 @@ def test_overruns_skip_ticks_but_never_the_start_of_the_session():
     cfg = _cfg("ilqg", duration=30.0)
     cfg.set("session", "speed", "20000")  # T_u = 0.25 ms of wall time: most deadlines are missed
     code, s = asyncio.run(run_session(cfg, sim=True, quiet=True))
-    assert code == 0
+    assert code == 5  # ran to its end, but not every tick: not a success (tests/test_preflight.py)
     assert s["overruns"] > 0 and 0 < s["ticks"] < 360
-    # the session still started (induction, set point) and closed the loop: doses were given
-    assert s["dose_mg"] > 0 and s["uavg"] > 0
+    # the session still started (induction at the first tick): drug was given and accounted
+    assert s["dose_mg"] > 0 and s["delivered_mg"] == pytest.approx(s["dose_mg"], rel=0.005)

@@ -53,6 +53,7 @@ class LoopResult:
     stopped_by: str = "completed"
     k_end: int = 0  # the loop stopped before tick k_end: session time covered = k_end T_u
     wall_s: float = 0.0
+    ticks_run: int = 0  # ticks this process ran (a resumed session's recorded ticks not counted)
 
     def metrics(self) -> dict:
         """The study's session metrics over the recorded ticks (NaN if too few)."""
@@ -311,6 +312,7 @@ class ControlLoop:
             k_prev = k
             k += 1
             self._ticks_this_run += 1
+            self.result.ticks_run = self._ticks_this_run
             self.result.k_end = min(k, plan.n_ticks)
 
     # ------------------------------------------------------------------ device links

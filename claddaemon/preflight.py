@@ -1,0 +1,71 @@
+"""Checks made before a session's first tick: every output path and the values that only fail at run time.
+
+A session that runs for hours must not find out at its end that its summary cannot be written, nor start
+at a speed no machine can hold.  Each failure is a ConfigError naming the key (exit 2, nothing started).
+Values checked when they are set are in claddaemon.config; this module checks what needs the file system
+or several values together.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from pathlib import Path
+
+from .config import ConfigError
+
+#: the least wall time a paced tick may have (s): below it even an idle machine misses most deadlines
+MIN_TICK_WALL_S = 2e-4
+_RERUN_URL = re.compile(r"^rerun\+https?://[A-Za-z0-9.\-\[\]:]+:\d{1,5}/proxy$")
+
+
+def check_writable_file(path: str | os.PathLike, key: str) -> None:
+    """ConfigError unless a file can be created or replaced at `path` (its directory exists, is a directory
+    and accepts a new file; the path itself is not a directory).  Leaves nothing behind."""
+    p = Path(path)
+    if str(path).strip() == "":
+        raise ConfigError(f"{key}: empty path")
+    if p.is_dir():
+        raise ConfigError(f"{key} = {str(p)!r}: is a directory; give a file path")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.exists():
+        raise ConfigError(f"{key} = {str(p)!r}: directory {str(parent)!r} does not exist")
+    if not parent.is_dir():
+        raise ConfigError(f"{key} = {str(p)!r}: {str(parent)!r} is not a directory")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ConfigError(f"{key} = {str(p)!r}: the file exists and is not writable")
+    try:
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=f".{p.name}.", suffix=".probe"):
+            pass
+    except OSError as e:
+        raise ConfigError(f"{key} = {str(p)!r}: cannot write in {str(parent)!r} ({e.strerror or e})") from None
+
+
+def check_outputs(cfg) -> None:
+    """Summary, rerun file or URL and record path: usable before the first tick."""
+    out = cfg.output
+    if out.summary_json:
+        check_writable_file(out.summary_json, "[output] summary_json (--summary-json)")
+    if out.rerun == "save":
+        if not out.rerun_target:
+            raise ConfigError("[output] rerun = 'save' needs rerun_target, a .rrd path (--rerun save PATH.rrd)")
+        check_writable_file(out.rerun_target, "[output] rerun_target (--rerun save)")
+    elif out.rerun == "connect" and out.rerun_target and not _RERUN_URL.match(out.rerun_target):
+        raise ConfigError(f"[output] rerun_target = {out.rerun_target!r} (--rerun connect): not a rerun gRPC URL; "
+                          "expected rerun+http://HOST:PORT/proxy, e.g. rerun+http://127.0.0.1:9876/proxy")
+    if out.record:
+        p = Path(out.record)
+        if p.is_dir():
+            raise ConfigError(f"[output] record = {str(p)!r} (--record): is a directory; give a file path")
+        if not p.exists():
+            check_writable_file(p, "[output] record (--record)")
+
+
+def check_pace(cfg, speed: float, Tu_s: float) -> None:
+    """A paced speed must leave each tick MIN_TICK_WALL_S of wall time (lock-step 'max' has no deadline)."""
+    if speed != float("inf") and Tu_s / speed < MIN_TICK_WALL_S:
+        raise ConfigError(
+            f"[session] speed = {cfg.session.speed!r} (--speed): a tick of T_u = {Tu_s:g} s would get "
+            f"{Tu_s / speed * 1e6:.3g} us of wall time; at most {Tu_s / MIN_TICK_WALL_S:g} x at this T_u, "
+            "or 'max' (lock-step, as fast as the machine goes)")
