@@ -446,6 +446,10 @@ class ControlLoop:
     async def shutdown(self) -> None:
         """Leave the pump in the supervisor's exit state: stopped (default) or holding its rate."""
         t = self.clock.now()
+        if self.sim_clock is not None and not self.clock.lockstep:
+            # a paced simulated pump ran on until now (skipped last ticks, a stall before SIGTERM)
+            with contextlib.suppress(DeviceError):
+                await self.sim_clock.advance_to(t)
         d = self.sup.shutdown(t, rate_in_force=self.u_applied)
         self._supervisor_events(d.events)
         try:
