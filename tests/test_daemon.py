@@ -81,8 +81,8 @@ def test_wall_clock_pacing_runs_at_the_requested_speed():
     t0 = time.perf_counter()
     code, s = asyncio.run(run_session(cfg, sim=True, quiet=True))
     el = time.perf_counter() - t0
-    # paced: never faster than the clock (a loaded machine may skip ticks, counted as overruns)
-    assert code == 0 and s["sim_minutes"] == pytest.approx(6.0) and s["ticks"] >= 36
+    # paced: never faster than the clock (a loaded machine may skip ticks, counted as overruns: exit 5)
+    assert code == (5 if s["overruns"] else 0) and s["sim_minutes"] == pytest.approx(6.0) and s["ticks"] >= 36
     assert el >= 0.59
 
 
