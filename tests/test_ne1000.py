@@ -1229,3 +1229,15 @@ def test_malformed_frames_counted_by_typed_reason():
     out = basic.feed(b"\x0200S" + b"\x0200S\x03" + b"\x02" + b"9" * 70 + b"\x03" + b"\x0200Q\x03") + basic.flush()
     assert sum(isinstance(x, ne.Reply) for x in out) == 1
     assert basic.counts == {"TruncatedFrame": 1, "MalformedFrame": 1, "MalformedReply": 1}
+
+
+@pytest.mark.parametrize("pump_safe,driver_safe", [(0, 5), (5, 5), (5, 0), (0, 0)])
+@arun
+async def test_first_open_finds_the_pump_in_either_mode_without_a_retry(pump_safe, driver_safe):
+    """A just-powered pump (alarm R pending) in basic or safe mode (kept in its memory): one open()
+    succeeds, with no reply time-out, in the driver's mode."""
+    async with rig(safe_mode_s=driver_safe, emu_kw={"safe_s": pump_safe}) as (emu, pump, _, _):
+        assert pump.connected and pump.reply_timeouts == 0
+        assert pump.safe_mode_active == bool(driver_safe) and emu.safe_s == driver_safe
+        assert [k for k, _ in pump.device_events] == ["pump_power_on_alarm"]
+        assert (await pump.set_rate(7.95)).running

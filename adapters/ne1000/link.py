@@ -334,10 +334,10 @@ class PumpLink:
         """
         req = Request(self.address, "SAF", str(int(n)))
         last: DeviceError | None = None
-        for tx_safe in (True, False):
+        for tx_safe, attempts in ((True, self.retries + 1), (False, 1)):
             try:
                 r = self._alarm_resend(
-                    lambda: self.exchange(req, EXPECT_ACK, attempts=1, tx_safe=tx_safe, rx_safe=None,
+                    lambda: self.exchange(req, EXPECT_ACK, attempts=attempts, tx_safe=tx_safe, rx_safe=None,
                                           log_failures=False), f"SAF {n}")
             except (DeviceTimeout, NE1000ProtocolError, PumpCommError) as e:
                 last = e
@@ -419,7 +419,13 @@ class PumpLink:
     def _note_reply(self, reply: Reply) -> None:
         self.last_ok_mono = time.monotonic()
         if reply.alarm is not None:
-            log.warning("%s: pump alarm %s: %s", self.tag(), reply.alarm, ALARM_CODES.get(reply.alarm, "?"))
+            power_on = reply.alarm == "R" and not self._configured_once
+            (log.info if power_on else log.warning)("%s: pump alarm %s: %s%s", self.tag(), reply.alarm,
+                                                    ALARM_CODES.get(reply.alarm, "?"),
+                                                    " (power-on)" if power_on else "")
+            # in safe mode the pump also sends an alarm packet unsolicited (auto-alarm), which does
+            # not clear the alarm: a second alarm reply may follow; drain before the next request
+            self._dirty = True
             with self._alarm_lock:
                 self._pending_alarm = reply.alarm
             self.last_status = "S"
