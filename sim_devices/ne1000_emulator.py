@@ -22,7 +22,8 @@ other units while the plunger moves answers ``?NA`` and keeps the old rate;
 mode's framing (safe for n > 0, basic for SAF 0); at power-on (start, and
 :meth:`NE1000Emulator.power_cycle`) the first command is answered with alarm
 ``R`` and not executed; a volume target (VOL v, v > 0) stops the plunger when
-reached, VOL 0 means none; DIA resets the dispensed counters.
+reached, VOL 0 means none; DIA resets the dispensed counters; in safe mode an
+alarm is also sent unsolicited (auto-alarm), which does not clear it.
 
 Emulator choices where the protocol facts are silent (see
 docs/protocols_ne1000.md): other replies are framed like the request that
@@ -87,6 +88,8 @@ class NE1000Emulator:
         seed: seed for the fault injector's random bytes.
         link_dir: directory for the port symlink (default: a new temp dir).
         power_on_alarm: answer the first command with alarm R (a pump just switched on).
+        auto_alarm: in safe mode, also send an alarm packet unsolicited when an alarm occurs
+            (the manual's auto-alarm; it does not clear the alarm).
         safe_s: safe mode n the pump starts in (kept in its non-volatile memory).
         volume_target_ml: a VOL target left on the pump (mL, 0 = none).
         infused_ml: the dispensed counter at start (mL).
@@ -105,6 +108,7 @@ class NE1000Emulator:
         seed: int = 0,
         link_dir: str | None = None,
         power_on_alarm: bool = True,
+        auto_alarm: bool = True,
         safe_s: int = 0,
         volume_target_ml: float = 0.0,
         infused_ml: float = 0.0,
@@ -133,6 +137,9 @@ class NE1000Emulator:
         self.safe_s = int(safe_s)
         self.alarm: str | None = "R" if power_on_alarm else None
         self.not_applicable = 0  #: commands answered ?NA (e.g. a unit change while running)
+        self.auto_alarm = auto_alarm
+        self._unsolicited: list[bytes] = []
+        self.auto_alarms_sent = 0  #: alarm packets sent unsolicited (safe mode)
         self._t_last = self._now_min()
         self._last_valid_s = self._safe_clock_s()
         self._applied = 0.0
@@ -352,6 +359,9 @@ class NE1000Emulator:
     def _raise(self, code: str) -> None:
         self.alarm = code
         self._set_running(False)
+        if self.safe_s and self.auto_alarm and not self._silent:  # auto-alarm: sent unsolicited,
+            self._unsolicited.append(Reply(self.address, "A", f"?{code}", True).encode())  # not cleared
+            self._wake()
 
     def _set_running(self, running: bool) -> None:
         self.running = running
@@ -618,4 +628,9 @@ class NE1000Emulator:
             for out in replies:
                 if delay:
                     time.sleep(delay)
+                self._write(out)
+            with self._lock:
+                unsolicited, self._unsolicited = self._unsolicited, []
+            for out in unsolicited:
+                self.auto_alarms_sent += 1
                 self._write(out)

@@ -1241,3 +1241,32 @@ async def test_first_open_finds_the_pump_in_either_mode_without_a_retry(pump_saf
         assert pump.safe_mode_active == bool(driver_safe) and emu.safe_s == driver_safe
         assert [k for k, _ in pump.device_events] == ["pump_power_on_alarm"]
         assert (await pump.set_rate(7.95)).running
+
+
+ALARM_S_SAFE = b"\x02\t00A?Su\xa7\x03"
+
+
+def test_conformance_auto_alarm_in_safe_mode_does_not_clear_it():
+    """NE-1000 manual §10.2.3: in safe mode the pump sends an alarm packet by itself; that message
+    does not clear the alarm, the reply to the next valid command does."""
+    with raw_emulator(safe_s=5) as (emu, line):
+        emu.raise_alarm("S")
+        assert line.ask(b"", len(ALARM_S_SAFE)) == ALARM_S_SAFE  # unsolicited
+        assert line.ask(SAFE["status"][0], len(ALARM_S_SAFE)) == ALARM_S_SAFE  # still pending
+        assert line.ask(SAFE["status"][0], len(ACK_SAFE)) == ACK_SAFE  # cleared by that reply
+        assert emu.auto_alarms_sent == 1
+
+
+@arun
+async def test_driver_stays_in_step_after_an_unsolicited_alarm():
+    async with rig() as (emu, pump, _, _):
+        await pump.set_rate(7.95)
+        emu.raise_alarm("S")  # the pump stalls while the driver is idle: an alarm packet arrives
+        await wait_for(lambda: emu.auto_alarms_sent == 1)
+        with pytest.raises(PumpAlarm) as ei:
+            await pump.set_rate(8.0)
+        assert ei.value.code == "S"
+        for want in (8.0, 9.5, 7.0):  # every later exchange is answered by its own reply
+            st_ = await pump.set_rate(want)
+            assert st_.running and st_.rate == pytest.approx(want) and st_.alarm is None
+        assert (await pump.status()).rate == pytest.approx(7.0)
