@@ -17,7 +17,7 @@ import numpy as np
 import scipy.linalg
 
 KE0 = 0.456  # 1/min, Schnider 1999: k41 = ke0
-EFFECT_RATIO = 1e-5  # k14 = 1e-5 * k41 (FACTS.md ambiguity 1)
+EFFECT_RATIO = 1e-5  # k14 = 1e-5 * k41 (docs/reproduction.md, ambiguity 1)
 X50_NOMINAL = 6.8e-5  # mg, effect-site amount at half effect (paper Sec. 3.1)
 GAMMA_NOMINAL = 3.0965  # Hill coefficient (paper Sec. 3.1)
 
@@ -213,7 +213,7 @@ class Plant:
     State x (n, 4) in mg.  Between rate changes the PK is linear with
     piecewise-constant u, so `advance(u, dt)` is exact for any dt (min).
     The marker is y = hill(d * x4): the effect-site disturbance d (default 1)
-    scales x4 as an output disturbance (FACTS.md ambiguity 4, reading
+    scales x4 as an output disturbance (docs/reproduction.md, ambiguity 4, reading
     "output"); `scale_x4` applies the other reading (a jump of the state).
     """
 

@@ -107,3 +107,33 @@ def test_acknowledging_an_unknown_alarm_kind_says_so_and_lists_the_known_ones():
     assert not ok and why.startswith("unknown alarm kind 'nonsense'; known kinds: marker_invalid, fallback, ")
     assert why.endswith(", or 'all'")
     assert s.command(0.0, "ack_alarm", "fallback") == (False, "no unacknowledged alarm 'fallback'")
+
+
+def test_example_config_has_every_key_and_shows_the_safety_defaults():
+    """The README says every key is in deploy/claddaemon.example.toml: every table and key the schema knows."""
+    import dataclasses
+    import re
+    import tomllib
+    from pathlib import Path
+
+    from claddaemon.config import SECTIONS, load_config
+    from claddaemon.safety import SafetyConfig
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "claddaemon.example.toml"
+    text = path.read_text()
+    data = tomllib.loads(text)
+    load_config(str(path))  # and it is valid
+    for section, cls in SECTIONS.items():
+        missing = {f.name for f in dataclasses.fields(cls)} - set(data.get(section, {}))
+        assert not missing, f"[{section}] lacks {sorted(missing)}"
+    derived = {"marker_period_min", "on_exit"}  # from [session] Ty_s and [pump] on_exit unless set
+    safety = data["safety"]
+    for f in dataclasses.fields(SafetyConfig):
+        if f.name in derived:
+            assert re.search(rf"^# {f.name}\b", text, re.M), f.name
+            continue
+        assert f.name in safety, f"[safety] lacks {f.name}"
+        shown = None if safety[f.name] == "none" else safety[f.name]
+        # a copy of the example must not weaken a safe default
+        assert shown == f.default, f"[safety] {f.name} = {safety[f.name]!r}, but the default is {f.default!r}"
+    assert set(safety) <= {f.name for f in dataclasses.fields(SafetyConfig)}

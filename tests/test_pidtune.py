@@ -205,7 +205,7 @@ def test_errors():
 
 @pytest.mark.parametrize("Tu_s", [5, 10])
 def test_nominal_plant_lands_in_ms_band(Tu_s):
-    """FACTS: Ms 1.3-1.4 with the Tu/2 hold in the loop tracks well at both Tu."""
+    """docs/pidtune.md: Ms 1.3-1.4 with the Tu/2 hold in the loop tracks well at both Tu."""
     Tu = Tu_s / 60.0
     P = nominal_plant()
     assert float(P.C[0, 3]) == pytest.approx(681.6, rel=1e-3)

@@ -91,6 +91,8 @@ def test_table1_md_renders_readable_numbers_and_whole_cells(tmp_path):
     r, out = _study(tmp_path, "--cohort", str(cohort), "--scenario", str(sc), "--design", "pid", "--design",
                     "ilqg:1e13:10", "--design", "ilqg:1e13:3", "--Tu", "5", "--V", "1e-4")
     assert r.returncode == 0, r.stderr
+    # progress off a terminal: plain lines, a stage for the outputs
+    assert "\r" not in r.stderr and "simulate: 100 %" in r.stderr and "write outputs: design.json (4/4)" in r.stderr
     md = (out / "table1.md").read_text()
     rows = _md_rows(md, "ilqg")
     assert [c[:3] for c in rows] == [["ilqg", "1e13", "10"], ["ilqg", "1e13", "3"]]
@@ -115,3 +117,29 @@ def test_study_out_is_checked_before_any_simulation(tmp_path):
         assert r.returncode == 2 and f"--out {out}: {message}" in r.stderr, r.stderr
         assert "sessions:" not in r.stderr  # nothing was simulated
     assert f.read_text() == "keep me"
+
+
+def test_progress_is_plain_lines_off_a_terminal_and_a_bar_per_stage_on_one():
+    import io
+
+    from claddaemon.study.progress import Progress
+
+    log = io.StringIO()
+    p = Progress(log, tty=False)
+    for i in range(41):
+        p(i / 40, "T_u = 5 s")
+    p.stage("write outputs", 2)
+    p.step("table1.csv")
+    p.step("fig_metrics.png")
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue()
+    assert [ln.split()[1] for ln in lines[:11]] == [str(10 * i) for i in range(11)]
+    assert lines[11].startswith("write outputs: table1.csv (1/2)") and lines[12].startswith("write outputs: fig_metrics.png (2/2)")
+    tty = io.StringIO()
+    p = Progress(tty, tty=True)
+    for i in range(5):
+        p(i / 4, "T_u = 10 s")
+    p.stage("write outputs", 1)
+    p.step("design.json")
+    out = tty.getvalue()
+    assert "simulate: 100%|" in out and "write outputs: 100%|" in out and "design.json" in out

@@ -2,12 +2,12 @@
 
 LQR: continuous-time gain K_C from (A, B, Q, R) with python-control.
 Kalman: the paper's filter is continuous-time with process noise intensity W
-and measurement noise intensity V (FACTS.md ambiguity 6).  Sampled at the
+and measurement noise intensity V (docs/reproduction.md, ambiguity 6).  Sampled at the
 update interval T (min), the equivalent discrete filter has
   Q_d = integral_0^T e^{A s} W e^{A's} ds   (exact, Van Loan)
   R_d = V / T                                (white noise of intensity V seen through a T-sample)
 which is the reading used by default ("continuous"); R_d = V ("sampled") is
-the faster alternative FACTS.md warns about.  The same R_d is the variance of
+the faster alternative docs/reproduction.md (ambiguity 6b) warns about.  The same R_d is the variance of
 the simulated monitor noise (see claddaemon.noise).
 """
 
@@ -52,7 +52,7 @@ def lqr_weights(model: LinearModel, u_max: float, rho: float, q_reading: str = "
     """Q and R of Sec. 3.1.  x_max is the steady state at u_max (eq. 4).
 
     q_reading "scalar" uses the central compartment's x_1,o in every entry of
-    diag(Q) (FACTS.md ambiguity 3, the reading that reproduces Table 1);
+    diag(Q) (docs/reproduction.md, ambiguity 3, the reading that reproduces Table 1);
     "component" uses (x_i,max - x_i,o).
     """
     x_max = model.x_ss(u_max)

@@ -13,7 +13,8 @@ from ..model import NOMINAL
 from ..scenario import PAPER, ScenarioError, load_scenario
 from .paper import PAPER_TUS, PAPER_VS, paper_findings, write_outputs
 from .engine import ENGINES, default_engine
-from .runner import Progress, run_study
+from .progress import Progress
+from .runner import run_study
 
 
 def _design(text: str) -> ControllerDesign:
@@ -55,7 +56,7 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
         q.add_argument("--scenario", metavar="TOML", help="scenario file (default: the paper's)")
         q.add_argument("--no-figures", action="store_true", help="skip the figures (PNG + SVG)")
-        q.add_argument("--q-reading", choices=["scalar", "component"], default="scalar", help="diag(Q) reading (FACTS 3)")
+        q.add_argument("--q-reading", choices=["scalar", "component"], default="scalar", help="diag(Q) reading: scalar x_1,o in every entry (default, reproduces Table 1) or per component (docs/reproduction.md, ambiguity 3)")
         q.add_argument("--kf-input", choices=["applied", "applied-integral", "lqg"], default="applied-integral",
                        help="estimator input for LQG/ILQG (docs/reproduction.md)")
         q.add_argument("--anti-windup", choices=["clamp", "none", "conditional"], default="clamp",
@@ -105,13 +106,15 @@ def main(argv=None) -> int:
     n = len(designs) * len(Tus) * len(Vs) * len(patients)
     print(f"{n} sessions: {len(designs)} designs x T_u {Tus} s x V {Vs} x {len(patients)} patients "
           f"(nominal + {len(cohort)}), scenario {scenario.name!r}, seed {a.seed}, engine {engine}", file=sys.stderr)
+    progress = Progress()
     try:
-        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, traces=True, progress=Progress(),
+        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, traces=True, progress=progress,
                         engine=engine)
     except ValueError as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
-    paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup)
+    paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup,
+                          progress=progress)
     found = paper_findings(res.table_rows())
     if found:
         failed = [f"{name} ({detail})" for name, ok, detail in found if not ok]

@@ -131,23 +131,37 @@ def findings_markdown(findings: list[tuple[str, bool, str]], setup: str | None =
 
 
 def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool = True,
-                  setup: str | None = None) -> dict[str, Path]:
-    """Every output of a study into `out`; setup: see table1_markdown."""
+                  setup: str | None = None, progress=None) -> dict[str, Path]:
+    """Every output of a study into `out`; setup: see table1_markdown; progress: a
+    study.progress.Progress, told of each file (a figure counts once for its PNG and SVG)."""
+    kinds = {ln.design.kind for g in res.groups for ln in g.lanes}
+    if progress is not None:
+        progress.stage("write outputs", 4 + (len(kinds) + 1 if figures else 0))
+
+    def done(name):
+        if progress is not None:
+            progress.step(name)
+
     out.mkdir(parents=True, exist_ok=True)
     rows = res.table_rows()
     paths = {"table1.csv": out / "table1.csv", "sessions.csv": out / "sessions.csv", "table1.md": out / "table1.md",
              "design.json": out / "design.json"}
     write_csv(paths["table1.csv"], rows, TABLE_COLUMNS)
+    done("table1.csv")
     write_csv(paths["sessions.csv"], res.session_rows(), SESSION_COLUMNS)
+    done("sessions.csv")
     paths["table1.md"].write_text(table1_markdown(rows, setup) + findings_markdown(paper_findings(rows), setup))
+    done("table1.md")
     designs = {}
     for g in res.groups:
         for V in sorted({ln.V for ln in g.lanes}):
             designs[f"Tu={g.timing.Tu_s:g}s V={V:g}"] = design_report(basis, g.timing.Tu, V, g.timing.Ty)
     paths["design.json"].write_text(json.dumps(designs, indent=2))
+    done("design.json")
     if figures:
         from .plots import metrics_figure, trajectory_figures
 
-        paths.update(trajectory_figures(res, out))
+        paths.update(trajectory_figures(res, out, done=done))
         paths.update(metrics_figure(res, out, paper_medians()))
+        done("fig_metrics")
     return paths

@@ -174,8 +174,9 @@ def cell_summaries(res) -> dict:
     return cells
 
 
-def trajectory_figures(res, out: Path, cells: dict | None = None) -> dict[str, Path]:
-    """fig_<kind>.png/.svg: rows = (y, u) per design of that kind, columns = (T_u, V) conditions."""
+def trajectory_figures(res, out: Path, cells: dict | None = None, done=None) -> dict[str, Path]:
+    """fig_<kind>.png/.svg: rows = (y, u) per design of that kind, columns = (T_u, V) conditions.
+    done(name) is called after each figure is written."""
     plt = _pyplot()
     cells = cell_summaries(res) if cells is None else cells
     conds = list(dict.fromkeys((Tu, V) for _, Tu, V in cells))
@@ -216,6 +217,8 @@ def trajectory_figures(res, out: Path, cells: dict | None = None) -> dict[str, P
         fig.tight_layout(rect=(0, 0.45 / (2.3 * nrow + 0.9), 1, 1))
         paths.update(_save(fig, out, f"fig_{kind}"))
         plt.close(fig)
+        if done is not None:
+            done(f"fig_{kind}")
     return paths
 
 

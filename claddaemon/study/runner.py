@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import time
 from pathlib import Path
 
 import numpy as np
@@ -90,22 +89,3 @@ def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-
-
-class Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, stream=None, width: int = 30):
-        import sys
-
-        self.stream = stream or sys.stderr
-        self.width = width
-        self.t0 = time.perf_counter()
-
-    def __call__(self, frac: float, label: str = "") -> None:
-        n = int(self.width * frac)
-        el = time.perf_counter() - self.t0
-        self.stream.write(f"\r[{'#' * n}{'.' * (self.width - n)}] {100 * frac:5.1f} %  {el:6.1f} s  {label:<16}")
-        if frac >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
