@@ -297,6 +297,8 @@ def summary_line(summary: dict) -> str:
             f"{summary['sim_minutes']:.1f} min in {summary['wall_s']:.2f} s wall; ")
     if summary.get("inacc") is None:
         perf = summary.get("metrics_note", "no closed-loop metrics")
+        if summary.get("uavg") is not None:
+            perf += f", u_avg {summary['uavg']:.3f} mg/min"
     else:
         perf = (f"inacc {summary['inacc']:.2f} %, bias {summary['bias']:.2f} %, "
                 f"u_avg {summary['uavg']:.3f} mg/min")

@@ -53,6 +53,7 @@ def test_ctrl_c_and_sigterm_stop_between_ticks_with_the_pump_stopped(tmp_path, s
     assert "nan" not in out and "before the loop closed (open-loop induction lasts 5 min)" in out
     s = json.loads(js.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the summary JSON"))
     assert s["inacc"] is None and s["bias"] is None and "before the loop closed" in s["metrics_note"]
+    assert s["uavg"] > 0  # the induction rate of the one tick
 
 
 def _ticks(db):

@@ -56,10 +56,11 @@ class LoopResult:
     ticks_run: int = 0  # ticks this process ran (a resumed session's recorded ticks not counted)
 
     def metrics(self) -> dict:
-        """The study's session metrics over the recorded ticks (NaN if too few)."""
+        """The study's session metrics over the recorded ticks; the PE metrics are NaN with fewer
+        than 2 closed-loop ticks with a valid marker (uavg, the mean applied rate, needs 1 tick)."""
         w = np.array(self.closed, dtype=bool) & np.isfinite(np.array(self.y, dtype=float))
         if w.sum() < 2:
-            return {k: math.nan for k in METRICS}
+            return {k: math.nan for k in METRICS} | {"uavg": float(np.mean(self.u)) if self.u else math.nan}
         return session_metrics(np.array(self.t), np.array(self.y, dtype=float), np.array(self.y_sp),
                                np.array(self.u), w)
 
