@@ -249,10 +249,13 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
             raise ConfigError("transport 'serial' with real devices needs the daemon clock")
         pump_time = mon_time = SessionTime(clock)
         sample_time = None
-    pump_drv = NE1000Pump(pump_port, tr.pump_baud, tr.pump_address, concentration_mg_ml=conc,
-                          syringe_diameter_mm=tr.syringe_diameter_mm, safe_mode_s=SAFE_MODE_S,
-                          timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time, u_max_mg_min=u_max,
-                          events=events)
+    try:
+        pump_drv = NE1000Pump(pump_port, tr.pump_baud, tr.pump_address, concentration_mg_ml=conc,
+                              syringe_diameter_mm=tr.syringe_diameter_mm, safe_mode_s=SAFE_MODE_S,
+                              timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time, u_max_mg_min=u_max,
+                              events=events)
+    except ValueError as e:  # e.g. a u_max no rate unit of the pump can hold
+        raise ConfigError(f"NE-1000 pump on {pump_port}: {e}") from None
     mon_drv = BISVistaMonitor(monitor_port, tr.monitor_baud, tr.marker, period, channel=tr.monitor_channel,
                               now_min=mon_time, sample_time=sample_time, open_timeout_s=min(2.0, tr.wait_s))
     pump, monitor = SerialPump(pump_drv, events), SerialMonitor(mon_drv, events)

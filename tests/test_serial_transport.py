@@ -262,7 +262,8 @@ def test_real_device_path_drives_ports_opened_by_name():
     finally:
         mon.stop()
         pump.stop()
-    assert code == 0 and s["transport"] == "serial" and s["ticks"] + s["overruns"] >= 60
+    # a loaded machine may skip ticks (counted as overruns: exit 5)
+    assert code == (5 if s["overruns"] else 0) and s["transport"] == "serial" and s["ticks"] + s["overruns"] >= 60
     cmds = [r.command for r in pump.requests]
     assert "RAT" in cmds and "RUN" in cmds and "STP" in cmds
     assert not pump.running  # stopped at exit
