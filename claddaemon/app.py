@@ -400,6 +400,11 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
     if sim:
         from sim_devices.bed import SimBed
 
+        for key in ("pump_port", "monitor_port"):  # e.g. a bed's --config reused for a simulation
+            if getattr(cfg.transport, key):
+                print(f"claddaemon: --sim: [transport] {key} = {getattr(cfg.transport, key)!r} is not used "
+                      "(the devices are simulated)", file=sys.stderr)
+
         bed = SimBed(patient, scenario, timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
         for f in cfg.sim.faults:
             bed.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))

@@ -138,3 +138,12 @@ def test_example_config_has_every_key_and_shows_the_safety_defaults():
         # a copy of the example must not weaken a safe default
         assert shown == f.default, f"[safety] {f.name} = {safety[f.name]!r}, but the default is {f.default!r}"
     assert set(safety) <= {f.name for f in dataclasses.fields(SafetyConfig)}
+
+
+def test_a_configured_serial_port_with_sim_is_named_as_unused(tmp_path):
+    conf = tmp_path / "c.toml"
+    conf.write_text('[transport]\nkind = "embedded"\npump_port = "/dev/ttyUSB0"\n')
+    r = subprocess.run(DAEMON + ["--sim", "--config", str(conf), "--speed", "max", "--duration", "10", "-q"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "--sim: [transport] pump_port = '/dev/ttyUSB0' is not used (the devices are simulated)" in r.stderr
