@@ -147,3 +147,22 @@ def test_a_configured_serial_port_with_sim_is_named_as_unused(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "--sim: [transport] pump_port = '/dev/ttyUSB0' is not used (the devices are simulated)" in r.stderr
+
+
+def test_docs_and_help_do_not_point_at_files_outside_the_repository():
+    """The fact sheet the project started from is not in the repository: docs state the facts themselves."""
+    from pathlib import Path
+
+    from claddaemon.study.cli import parser
+
+    root = Path(__file__).resolve().parents[1]
+    for p in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        assert "FACTS" not in p.read_text(), p.name
+    assert "FACTS" not in parser().format_help() + parser()._subparsers._group_actions[0].choices["paper"].format_help()
+    assert "## The paper's ambiguities and how each was resolved" in (root / "docs" / "reproduction.md").read_text()
+    sim = (root / "docs" / "scenarios.md").read_text()
+    from claddaemon.config import COMMAND_KINDS
+    from sim_devices.bed import MONITOR_FAULTS, PUMP_FAULTS
+
+    for kind in MONITOR_FAULTS + PUMP_FAULTS + COMMAND_KINDS:  # every [sim] kind is documented
+        assert f"`{kind}`" in sim, kind
