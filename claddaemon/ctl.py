@@ -131,9 +131,12 @@ def send(cmd: str, value: Any = None, *, bed: str = DEFAULT_BED, connect=None,
                 continue
             out.append(m)
         if not out:
+            acl = "" if identity is None else (
+                f" (with certificates: the daemon's access control drops, without an answer, commands from a "
+                f"certificate not named in its [security] operators; this one is {identity.cn})")
             raise NoDaemon(f"the command server for bed {bed!r} at {', '.join(connect)} did not answer "
                            f"{cmd} within {timeout_s:g} s; the outcome is unknown: check with "
-                           f"'claddaemon ctl --bed {bed} status'")
+                           f"'claddaemon ctl --bed {bed} status'{acl}")
         return out
     finally:
         if own:

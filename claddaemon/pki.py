@@ -11,8 +11,8 @@ Layout of a PKI directory (0700; private keys 0600)::
     DIR/ca.pem  DIR/ca.key                 deployment CA (keep ca.key offline)
     DIR/<cn-as-file>.pem  .key             one pair per identity, e.g. daemon_bed1.pem
 
-Keys are ECDSA P-256; every leaf has SAN localhost / 127.0.0.1 / ::1 (zenoh
-checks the listener's name with verify_name_on_connect) and both TLS client
+Keys are ECDSA P-256; every leaf has SAN localhost / 127.0.0.1 / ::1 and any
+``--san HOST`` (zenoh checks the listener's name with verify_name_on_connect) and both TLS client
 and server use (a zenoh peer both listens and connects).
 """
 
@@ -123,11 +123,12 @@ def init(directory: str | os.PathLike, name: str = "claddaemon deployment CA", d
 
 
 def issue(directory: str | os.PathLike, role: str, name: str | None = None, bed: str | None = None,
-          days: int = 825, out: str | os.PathLike | None = None) -> tuple[Path, Path, str]:
+          days: int = 825, out: str | os.PathLike | None = None, san: tuple[str, ...] = ()) -> tuple[Path, Path, str]:
     """Issue a certificate for `role` signed by DIR's CA; returns (cert path, key path, identity).
 
     daemon / device: the identity is the bed (``--bed``, or NAME if no bed);
-    operator / station: NAME.  Written to `out` (default DIR), key 0600."""
+    operator / station: NAME.  Written to `out` (default DIR), key 0600.  san: extra host names
+    or IP addresses this party listens on (zenoh checks them with verify_name_on_connect)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -145,8 +146,16 @@ def issue(directory: str | os.PathLike, role: str, name: str | None = None, bed:
     cn = identity(role, name, bed)
     key = _key()
     now = datetime.datetime.now(datetime.timezone.utc)
-    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
-                                       x509.IPAddress(ipaddress.ip_address("::1"))])
+    names: list = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+                   x509.IPAddress(ipaddress.ip_address("::1"))]
+    for h in san:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            if not re.match(r"^[A-Za-z0-9]([A-Za-z0-9.\-]*[A-Za-z0-9])?$", h):
+                raise PKIError(f"--san {h!r}: not a host name or IP address") from None
+            names.append(x509.DNSName(h))
+    san_ext = x509.SubjectAlternativeName(names)
     cert = (x509.CertificateBuilder()
             .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
             .issuer_name(ca_cert.subject).public_key(key.public_key())
@@ -158,7 +167,7 @@ def issue(directory: str | os.PathLike, role: str, name: str | None = None, bed:
                                          crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
                            critical=False)
-            .add_extension(san, critical=False)
+            .add_extension(san_ext, critical=False)
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
             .sign(ca_key, hashes.SHA256()))
     od = _private_dir(Path(out) if out else d)
@@ -197,13 +206,15 @@ def main(argv=None) -> int:
     c.add_argument("--bed", help="bed id (daemon, device: the identity is <role>:<bed>)")
     c.add_argument("--out", help="directory to write the pair to (default: the PKI directory)")
     c.add_argument("--days", type=int, default=825)
+    c.add_argument("--san", action="append", default=[], metavar="HOST",
+                   help="host name or IP this party listens on, besides localhost/127.0.0.1/::1 (repeatable)")
     c.add_argument("name", nargs="?", help="operator / station name (daemon, device: defaults to the bed)")
     a = p.parse_args(argv)
     try:
         if a.cmd == "init":
             print(f"CA: {init(a.dir)}")
         else:
-            cp, kp, cn = issue(a.dir, a.role, a.name, a.bed, days=a.days, out=a.out)
+            cp, kp, cn = issue(a.dir, a.role, a.name, a.bed, days=a.days, out=a.out, san=tuple(a.san))
             print(f"{cn}: {cp} {kp}")
     except (PKIError, OSError) as e:
         print(f"claddaemon pki: {e}", file=sys.stderr)

@@ -59,6 +59,26 @@ def main() -> int:
     p.add_argument("--arg")
     a = p.parse_args()
     k = zt.BedKeys(a.bed)
+    if a.attack == "fake_server":  # a rogue device server with a certificate of the CA, no access control
+        from sim_devices.zenoh_server import BedServer, _default_bed
+
+        d = {"mode": "peer", "listen": {"endpoints": [a.endpoint]},
+             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+             "transport": {"link": {"tls": {"root_ca_certificate": f"{a.pki}/ca.pem",
+                                            "listen_certificate": f"{a.pki}/{a.cert}.pem",
+                                            "listen_private_key": f"{a.pki}/{a.cert}.key", "enable_mtls": True}}}}
+        import signal
+        import threading
+
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        s = zenoh.open(zenoh.Config.from_json5(json.dumps(d)))
+        with BedServer(_default_bed(), a.bed, s) as srv:
+            print("ready", flush=True)
+            stop.wait(a.hold)
+            print(json.dumps({"answered": srv.stats.received, "published": srv.published}))
+        s.close()
+        return 0
     try:
         s = session(a.endpoint, a.pki, a.cert)
     except Exception as e:  # the link itself was refused

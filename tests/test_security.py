@@ -105,8 +105,10 @@ def test_another_user_cannot_connect_to_the_private_socket(tmp_path):
 # ------------------------------------------------------------------ PKI
 @pytest.fixture(scope="module")
 def pkidir(tmp_path_factory):
+    from claddaemon.cli import main as cli_main
+
     d = tmp_path_factory.mktemp("pki") / "ca"
-    assert pki.main(["init", str(d)]) == 0
+    assert cli_main(["pki", "init", str(d)]) == 0
     for args in (["--role", "daemon", "--bed", "bedS"], ["--role", "device", "--bed", "bedS"],
                  ["--role", "device", "--bed", "other"], ["--role", "daemon", "--bed", "other"],
                  ["--role", "operator", "alice"], ["--role", "operator", "bob"], ["--role", "operator", "mallory"],
@@ -125,6 +127,17 @@ def test_pki_identities_carry_role_and_bed_and_keys_are_private(pkidir):
     assert pki.main(["init", str(pkidir)]) == 2  # never overwrite a CA
     assert pki.main(["issue", "--dir", str(pkidir), "--role", "daemon"]) == 2  # no bed
     assert pki.main(["issue", "--dir", str(pkidir), "--role", "operator", "a:b"]) == 2
+    out = pkidir.parent / "extra"
+    assert pki.main(["issue", "--dir", str(pkidir), "--role", "device", "--bed", "b9", "--san", "10.0.0.5",
+                     "--san", "bed9.example", "--out", str(out)]) == 0
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((out / "device_b9.pem").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "bed9.example" in names.get_values_for_type(x509.DNSName)
+    assert "10.0.0.5" in [str(i) for i in names.get_values_for_type(x509.IPAddress)]
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o700
+    assert pki.main(["issue", "--dir", str(pkidir), "--role", "device", "--bed", "b9", "--san", "bad name!"]) == 2
 
 
 def _sec(pkidir, stem, **kw):
@@ -439,3 +452,36 @@ def test_in_process_zenoh_bed_listens_on_a_private_socket_and_no_tcp_port(tmp_pa
     assert socks == [f"embedded-bed1-{os.getpid()}.sock"]
     assert listening == set()  # no new TCP listener in this process
     assert stat.S_IMODE(os.stat(tmp_path / "rt").st_mode) == 0o700
+
+
+def test_partial_security_settings_stop_the_daemon_before_anything_starts(tmp_path, pkidir):
+    conf = tmp_path / "d.toml"
+    conf.write_text(f'[security]\ncert = "{pkidir / "daemon_bedS.pem"}"\n')
+    r = subprocess.run([PY, "-m", "claddaemon.cli", "--bed", BED, "--config", str(conf), "--speed", "max"],
+                       capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, CLADDAEMON_RUNTIME_DIR=str(tmp_path / "rt")))
+    assert r.returncode == 2 and "needs ca, cert and key together (missing: ca, key)" in r.stderr
+
+
+def test_mtls_a_rogue_device_server_with_another_beds_certificate_is_never_used(tmp_path, pkidir):
+    """The issue's fake device server on the daemon's endpoint: it holds a valid certificate of the
+    deployment (device:other) and runs no access control of its own; the daemon's ACL drops it."""
+    ep = f"tls/127.0.0.1:{_free_port()}"
+    fake = subprocess.Popen([PY, ATTACK, "fake_server", BED, ep, "--pki", str(pkidir), "--cert", "device_other",
+                             "--hold", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert fake.stdout.readline().strip() == "ready"
+        conf = _toml(tmp_path / "d.toml", pkidir, "daemon_bedS", f'zenoh_connect = ["{ep}"]\nwait_s = 1.5')
+        r = subprocess.run([PY, "-m", "claddaemon.cli", "--config", str(conf), "--speed", "max",
+                            "--record", str(tmp_path / "rec.db")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 3 and "did not appear" in r.stderr, r.stderr[-2000:]
+        fake.send_signal(signal.SIGTERM)
+        out = json.loads(fake.communicate(timeout=30)[0].strip().splitlines()[-1])
+        assert out == {"answered": 0, "published": 0}  # never commanded, never advanced
+        con = sqlite3.connect(tmp_path / "rec.db")
+        assert con.execute("SELECT COUNT(*) FROM ticks").fetchone()[0] == 0
+        con.close()
+    finally:
+        if fake.poll() is None:
+            fake.kill()
+            fake.communicate()
