@@ -18,7 +18,10 @@ and disturbances over H hours), with, drawn from the seed:
 * [safety] limits for some sessions (dose per hour / session, max_step, max_min_at_umax, ramp, fallback policy,
   grace, N good samples, frozen_n, pump_failures_to_stop, on_exit);
 * 0-2 SIGKILLs of the daemon at random ticks (the record's tick count is polled read-only), each followed by a
-  restart of the same command on the same record, which resumes the interrupted session.
+  restart of the same command on the same record, which resumes the interrupted session;
+* in 20 % of the sessions a SIGTERM after the last kill ends the session early (exit 4); after every session the
+  same command is run once more and must be refused (exit 2, naming --new-session) without touching the record: a
+  session ends once, one induction per patient.
 
 Every K-th session (default K = 4, starting with session 1) runs over zenoh: the bed is served by a separate
 process (`soak.py --serve-bed`: claddaemon-sim's code path, plus the `[sim] faults` of the config, which
@@ -86,6 +89,7 @@ class Spec:
     faults: list  # logical faults {kind, t_start, t_end, value}
     commands: list  # {t, kind, value}
     u_max: float
+    sigterm: float | None = None  # fraction of the ticks at which the last run is stopped by SIGTERM
 
     @property
     def n_ticks(self) -> int:
@@ -250,6 +254,9 @@ def make_spec(seed: int, index: int, hours: float, zenoh_every: int = 4,
     if len(kills) == 2 and kills[1] - kills[0] < 0.1:
         kills[1] = min(0.95, kills[0] + 0.1)
 
+    # some sessions end by SIGTERM (the operator / systemd stop) after the last kill instead of running out
+    sigterm = float(rng.uniform(max(kills, default=0.0) + 0.05, 0.97)) if rng.random() < 0.2 else None
+
     bed_faults = []
     for f in faults:
         for kind in (("no_reply", "dropout") if f["kind"] == "link_loss" else (f["kind"],)):
@@ -263,7 +270,7 @@ def make_spec(seed: int, index: int, hours: float, zenoh_every: int = 4,
         "safety": safety,
         "sim": {"faults": bed_faults, "commands": commands},
     }
-    return Spec(index, float(hours), transport, kills, config, scenario, faults, commands, u_max)
+    return Spec(index, float(hours), transport, kills, config, scenario, faults, commands, u_max, sigterm)
 
 
 def _toml_value(v) -> str:
@@ -350,6 +357,8 @@ class Run:
     stderr: str
     killed_at: int | None = None  # the record's last tick k when the daemon was killed
     wall_s: float = 0.0
+    terminated_at: int | None = None  # ... when it was sent SIGTERM
+    rerun: bool = False  # the same command re-run after the session ended: must be refused, nothing changed
 
 
 def _start_bed_server(cfg_path: Path, bed: str, endpoint: str, log: Path) -> subprocess.Popen:
@@ -400,10 +409,18 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                     continue
             err = workdir / f"daemon{i}.err"
             ts = time.perf_counter()
+            term_at = None
             with open(err, "w") as ef:
                 p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=ef)
                 killed = None
                 try:
+                    if target is None and spec.sigterm is not None:
+                        goal = max(int(spec.sigterm * spec.n_ticks), last + 50)
+                        while p.poll() is None and max_tick(db) < goal and time.perf_counter() - ts < timeout_s:
+                            time.sleep(0.003)
+                        if p.poll() is None:
+                            p.send_signal(signal.SIGTERM)
+                            term_at = max_tick(db)
                     if target is not None:
                         while p.poll() is None and max_tick(db) < target and time.perf_counter() - ts < timeout_s:
                             time.sleep(0.003)
@@ -416,10 +433,18 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(30)
-            runs.append(Run(argv, p.returncode, err.read_text(), killed, time.perf_counter() - ts))
+            runs.append(Run(argv, p.returncode, err.read_text(), killed, time.perf_counter() - ts, term_at))
             if target is not None and killed is None:
                 break  # the session ended before the kill: reported by the checker
             last = killed if killed is not None else last
+        # a session ends once: the same command again (a systemd restart, an operator's re-run) is refused
+        before = snapshot(db)
+        err = workdir / "rerun.err"
+        ts = time.perf_counter()
+        with open(err, "w") as ef:
+            r = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=ef, timeout=timeout_s)
+        runs.append(Run(argv, r.returncode, err.read_text(), None, time.perf_counter() - ts, rerun=True))
+        snaps_after_rerun = (before, snapshot(db))
     finally:
         bed_err = ""
         if server is not None:
@@ -431,7 +456,7 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                 server.wait(10)
             bed_err = (workdir / "bed.err").read_text()
     return {"db": db, "runs": runs, "snapshots": snaps, "bed_stderr": bed_err, "wall_s": time.perf_counter() - t0,
-            "planned_kills": planned}
+            "planned_kills": planned, "rerun_snapshots": locals().get("snaps_after_rerun")}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -515,8 +540,19 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
             stats["kills"] += 1
             if r.returncode != -signal.SIGKILL:
                 V.add("exit", f"run {i}: killed daemon exit {r.returncode}, expected {-signal.SIGKILL}")
+        elif r.rerun:
+            if r.returncode != 2 or "--new-session" not in r.stderr:
+                V.add("ends_once", f"run {i}: re-running the command after the session ended: exit {r.returncode} "
+                      f"(expected 2, refused with --new-session named): {r.stderr[-300:]!r}")
+        elif r.terminated_at is not None:
+            stats["sigterms"] = stats.get("sigterms", 0) + 1
+            if r.returncode != 4:
+                V.add("exit", f"run {i}: SIGTERM exit {r.returncode} (expected 4): {r.stderr[-500:]!r}")
         elif r.returncode != 0:
             V.add("exit", f"run {i}: exit code {r.returncode} (expected 0): {r.stderr[-500:]!r}")
+    rs = run.get("rerun_snapshots")
+    if rs is not None and rs[0] != rs[1]:
+        V.add("ends_once", "the refused re-run changed the record")
     if run["runs"] and stats["kills"] != run.get("planned_kills", stats["kills"]):
         V.add("kill", f"{stats['kills']} kills done, {run.get('planned_kills')} planned (session ended first?)")
     if "Traceback" in run.get("bed_stderr", ""):
@@ -525,8 +561,11 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     # ---- record structure
     if len(sessions) != 1:
         V.add("record", f"{len(sessions)} sessions in the record, expected 1 (resumed, not restarted)")
-    if info.status != "completed" or info.ended_wall is None:
-        V.add("record", f"session status {info.status!r}, ended {info.ended_wall!r}")
+    terminated = any(r.terminated_at is not None for r in run["runs"])
+    if info.status != ("aborted" if terminated else "completed") or info.ended_wall is None:
+        V.add("record", f"session status {info.status!r}, ended {info.ended_wall!r} (SIGTERM: {terminated})")
+    if terminated:  # stopped early on purpose: everything up to the stop is checked
+        n_expected = min(n_expected, len(ticks))
     k = np.array([t["k"] for t in ticks], dtype=np.int64)
     if not np.array_equal(k, np.arange(n_expected)):
         d = np.flatnonzero(np.diff(k) != 1)
@@ -573,6 +612,13 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     # ---- per-tick arrays
     valid = np.array([bool(x["y_valid"]) for x in ticks])
     mode = [x["mode"] for x in ticks]
+    # one induction per patient: induction only in the first ticks, started once, never again after a restart
+    ind = [i for i, m_ in enumerate(mode) if m_ == "induction"]
+    if ind != list(range(len(ind))):
+        V.add("one_induction", f"induction at ticks {ind[:3]}..{ind[-3:]}: not one block from the start")
+    starts = [e for e in events if e["kind"] == "command" and (e["data"] or {}).get("kind") == "start_induction"]
+    if len(starts) != 1:
+        V.add("one_induction", f"{len(starts)} start_induction commands in the session, expected 1")
     u = np.array([np.nan if x["u"] is None else x["u"] for x in ticks])
     y_sp = np.array([np.nan if x["y_sp"] is None else x["y_sp"] for x in ticks])
     sup = [x["extra"]["sup"] for x in ticks]
@@ -1036,7 +1082,8 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
         faults.update(r["stats"]["faults"])
         detected.update(r["stats"]["detected"])
         skipped.update(r["stats"].get("skipped", {}))
-        for key in ("kills", "commands", "refused", "fallbacks", "reengages", "stops", "dose_limited", "ticks"):
+        for key in ("kills", "sigterms", "commands", "refused", "fallbacks", "reengages", "stops", "dose_limited",
+                    "ticks"):
             tot[key] += r["stats"].get(key, 0)
         tot["zenoh"] += r["stats"]["transport"] == "zenoh"
         for cat, _ in r["violations"]:
@@ -1046,7 +1093,7 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
     for kd in KINDS:
         print(f"  {kd:12s} {faults[kd]:5d} / {detected[kd]:5d}", file=out)
     print(f"not applicable: {dict(skipped)}", file=out)
-    print(f"kills={tot['kills']} commands={tot['commands']} (refused {tot['refused']}) fallbacks={tot['fallbacks']} "
+    print(f"kills={tot['kills']} sigterms+refused_reruns={tot['sigterms']}+{len(results)} commands={tot['commands']} (refused {tot['refused']}) fallbacks={tot['fallbacks']} "
           f"reengages={tot['reengages']} pump_stops={tot['stops']} dose_limited_sessions={tot['dose_limited']} "
           f"zenoh_sessions={tot['zenoh']} ticks={tot['ticks']} wall={wall:.1f}s", file=out)
     print("violations per check: " + (", ".join(f"{k}={v}" for k, v in sorted(cats.items())) or "none"), file=out)
