@@ -197,6 +197,11 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
             from .telemetry import Telemetry
 
             try:
+                if cfg.output.rerun == "save":  # private before the recorder writes into it
+                    import os
+
+                    os.close(os.open(cfg.output.rerun_target, os.O_WRONLY | os.O_CREAT, 0o600))
+                    os.chmod(cfg.output.rerun_target, 0o600)
                 telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
             except (OSError, ValueError, RuntimeError) as e:
                 raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
@@ -428,6 +433,9 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
 
 
 def main_run(cfg: Config, sim: bool, quiet: bool = False, new_session: bool = False) -> int:
+    import os
+
+    old_umask = os.umask(0o077)  # records, WAL/SHM, summaries, .rrd, captures: owner only (patient data)
     try:
         code, summary = asyncio.run(run_session(cfg, sim, quiet, new_session))
     except ConfigError as e:
@@ -436,6 +444,8 @@ def main_run(cfg: Config, sim: bool, quiet: bool = False, new_session: bool = Fa
     except DeviceError as e:
         print(f"claddaemon: device error: {e}", file=sys.stderr)
         return EXIT_DEVICE
+    finally:
+        os.umask(old_umask)
     print(summary_line(summary))  # also with -q: -q silences the per-tick status lines only
     if code == EXIT_OVERRUN:
         ach = summary.get("achieved_speed")

@@ -121,6 +121,83 @@ class RecordError(RuntimeError):
     """The file cannot be used as a claddaemon record, or the record API was misused."""
 
 
+_DAMAGED_ADVICE = ("It was left exactly as it is (main file and WAL untouched): keep it for analysis, and resume "
+                   "from a backup copy of the record or start the session on a new --record file.")
+
+
+def check_intact(path: str | Path) -> None:
+    """Refuse a record file that is damaged or not a claddaemon record, before anything writes to it.
+
+    The check never changes the files: the main file and its WAL are copied to a private temporary
+    directory and the copy is opened there (SQLite replays the WAL into the copy, not into the record),
+    then PRAGMA quick_check and the claddaemon identity (application_id, schema_version) are checked.
+    A missing file with no WAL is a new record; a 0-byte file with no WAL too (created empty, e.g. by
+    mktemp); a 0-byte or missing main file *with* a WAL beside it is a damaged record (its committed
+    ticks are in the WAL), never a new one.  Raises RecordError saying what is wrong and what to do.
+    """
+    import shutil
+    import tempfile
+
+    p = Path(path)
+    wal = p.with_name(p.name + "-wal")
+    size = p.stat().st_size if p.exists() else None
+    wal_size = wal.stat().st_size if wal.exists() else None
+    if size is None and wal_size is None:
+        return
+    if wal_size and not size:
+        what = "is missing" if size is None else "is empty (0 bytes)"
+        raise RecordError(f"{p}: damaged record: the main file {what} but its write-ahead log {wal.name} "
+                          f"({wal_size} bytes) is beside it, so committed ticks exist; it is not a new record. "
+                          + _DAMAGED_ADVICE)
+    if not size:
+        return
+    if not p.is_file():
+        raise RecordError(f"{p}: not a regular file")
+    with tempfile.TemporaryDirectory(prefix="claddaemon-check-") as d:
+        copy = Path(d) / "record.db"
+        try:
+            shutil.copyfile(p, copy)
+            if wal_size:
+                shutil.copyfile(wal, Path(d) / "record.db-wal")
+        except OSError as e:
+            raise RecordError(f"{p}: cannot read the record to check it ({e.strerror or e})") from None
+        try:
+            conn = sqlite3.connect(copy, isolation_level=None)
+        except sqlite3.Error as e:
+            raise RecordError(f"{p}: cannot open the record to check it ({e})") from None
+        try:
+            head = copy.read_bytes()[:16]
+            if head != b"SQLite format 3\x00":
+                raise RecordError(f"{p}: not a claddaemon session record (not an SQLite file). " + _DAMAGED_ADVICE)
+            rows = [r[0] for r in conn.execute("PRAGMA quick_check(5)")]
+            if rows != ["ok"]:
+                raise RecordError(f"{p}: damaged record: SQLite's integrity check reports "
+                                  f"{'; '.join(map(str, rows))}. " + _DAMAGED_ADVICE)
+            app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if app_id != APPLICATION_ID or "schema_version" not in tables:
+                raise RecordError(f"{p}: not a claddaemon session record (SQLite application_id={app_id:#x}, "
+                                  f"tables={sorted(tables)}). " + _DAMAGED_ADVICE)
+        except sqlite3.DatabaseError as e:
+            raise RecordError(f"{p}: damaged record: SQLite cannot read it ({e}). " + _DAMAGED_ADVICE) from None
+        finally:
+            conn.close()
+
+
+def _create_private(path: Path) -> None:
+    """Create a missing record file readable by its owner only (0600); SQLite gives its WAL and SHM
+    files the main file's permissions."""
+    import os
+
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return
+    except OSError as e:
+        raise RecordError(f"{path}: cannot create the record ({e.strerror or e})") from None
+    os.close(fd)
+
+
 @dataclass(frozen=True)
 class SessionInfo:
     """One session row plus counts; ``last_tick`` is the last tick row as a dict, or None."""
@@ -225,6 +302,9 @@ class SessionRecord:
 
         if readonly and not self.path.exists():
             raise RecordError(f"{self.path}: no such record file")
+        if not readonly:
+            check_intact(self.path)
+            _create_private(self.path)
         try:
             if readonly:
                 conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True,
