@@ -111,12 +111,15 @@ class SerialPump(Pump):
     def __init__(self, driver, events=None):
         self.driver = driver
         self.link = _LinkWatch("pump", driver.port, events)
+        self._identity_sent = False
 
     def _observe(self, detail: str = "") -> None:
         d = self.driver
         self.link.observe(self, d.connected, getattr(d, "link_losses", 0), detail)
 
     async def _do(self, call):
+        if not self._identity_sent:
+            self._report_identity()
         self._observe()
         try:
             st = await call()
@@ -130,6 +133,14 @@ class SerialPump(Pump):
 
     async def open(self) -> None:
         await self.driver.open()
+
+    def _report_identity(self) -> None:
+        """One event with the pump's VER reply (NE1000Pump.version), at the first command."""
+        self._identity_sent = True
+        v = getattr(self.driver, "version", None)
+        if v is not None and self.link.sink is not None:
+            self.link.sink("INFO", "pump_identity", f"pump on {self.driver.port}: {v.text}",
+                           {"device": "pump", "port": self.driver.port, "model": v.model, "firmware": v.firmware})
 
     async def close(self) -> None:
         await self.driver.close()
@@ -150,6 +161,7 @@ class SerialMonitor(MarkerSource):
     def __init__(self, driver, events=None):
         self.driver = driver
         self.link = _LinkWatch("monitor", driver.port, events)
+        self._identity_sent = False
 
     async def open(self) -> None:
         await self.driver.open()
@@ -160,7 +172,22 @@ class SerialMonitor(MarkerSource):
     def latest(self) -> MarkerSample | None:
         d = self.driver
         self.link.observe(self, d.connected, d.stats.get("disconnects", 0))
+        if not self._identity_sent:
+            self._report_identity()
         return d.latest()
+
+    def _report_identity(self) -> None:
+        """One event with the monitor's DSC information, once the first sample brought it."""
+        info = self.driver.device_info() if hasattr(self.driver, "device_info") else None
+        if info is None:
+            return
+        self._identity_sent = True
+        if self.link.sink is not None:
+            dsc = info["dsc"]
+            self.link.sink("INFO", "monitor_identity",
+                           f"monitor on {self.driver.port}: DSC id {dsc['dsc_id']}, PIC id {dsc['pic_id']}, "
+                           f"{dsc['channels']} channel(s), {info['body_bytes']}-byte bodies, "
+                           f"{info['channel']} trend block", {"device": "monitor", "port": self.driver.port, **info})
 
     async def wait_seq(self, seq: int, timeout: float) -> bool:
         return await self.driver.wait_seq(seq, timeout)

@@ -18,6 +18,7 @@ from claddaemon import bringup, capture, serial_port
 from claddaemon.app import run_session
 from claddaemon.cli import main as cli_main
 from claddaemon.config import Config
+from claddaemon.record import SessionRecord
 from sim_devices.bisvista_emulator import BISVistaEmulator
 from sim_devices.ne1000_emulator import NE1000Emulator
 
@@ -158,7 +159,9 @@ def test_daemon_capture_is_transparent_and_replays(tmp_path, capsys):
         return c
 
     path = tmp_path / "session.jsonl"
-    code, with_cap = asyncio.run(run_session(cfg(str(path)), sim=True, quiet=True))
+    c = cfg(str(path))
+    c.set("output", "record", str(tmp_path / "rec.sqlite"))
+    code, with_cap = asyncio.run(run_session(c, sim=True, quiet=True))
     code2, without = asyncio.run(run_session(cfg(), sim=True, quiet=True))
     assert code == code2 == 0
     assert serial_port.active_capture() is None  # uninstalled at the end
@@ -173,6 +176,11 @@ def test_daemon_capture_is_transparent_and_replays(tmp_path, capsys):
     assert out.count("monitor rx 0x34") == n and f"samples {n}" in out
     assert "pump    tx 00 RUN" in out and "pump    tx 00 SAF 10" in out
     assert "MALFORMED" not in out
+    # the instruments' identities are in the session record
+    with SessionRecord(tmp_path / "rec.sqlite", readonly=True) as rec:
+        ev = {e["kind"]: e for e in rec.events(rec.sessions()[-1].id)}
+    assert "NE1000V3.93" in ev["pump_identity"]["message"]
+    assert "DSC id 33" in ev["monitor_identity"]["message"] and "combined trend block" in ev["monitor_identity"]["message"]
 
 
 def test_capture_needs_the_serial_transport(capsys, tmp_path):
