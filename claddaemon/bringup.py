@@ -320,17 +320,21 @@ def cmd_replay(a) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="claddaemon devices", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="claddaemon devices", description="Bench bring-up (docs/hardware.md): "
+                                "'probe' opens the pump and/or monitor port read-only and shows identity and "
+                                "live values; 'replay' decodes a capture written by --capture.")
     sub = p.add_subparsers(dest="cmd", required=True)
     pr = sub.add_parser("probe", help="who answers on the ports, and live values (read-only)")
-    pr.add_argument("--pump-port", metavar="DEV")
-    pr.add_argument("--monitor-port", metavar="DEV")
-    pr.add_argument("--pump-baud", type=int, default=19200)
-    pr.add_argument("--pump-address", type=int, default=0, choices=range(100), metavar="0-99")
+    pr.add_argument("--pump-port", metavar="DEV", help="NE-1000 port, e.g. /dev/serial/by-id/usb-...")
+    pr.add_argument("--monitor-port", metavar="DEV", help="BIS Vista port")
+    pr.add_argument("--pump-baud", type=int, default=19200, metavar="BAUD", help="as set on the pump (default 19200)")
+    pr.add_argument("--pump-address", type=int, default=0, choices=range(100), metavar="0-99",
+                    help="as set on the pump (default 0)")
     pr.add_argument("--concentration", type=float, default=10.0, metavar="MG_ML",
                     help="drug concentration to show rates in mg/min (default 10)")
-    pr.add_argument("--monitor-baud", type=int, default=57600)
-    pr.add_argument("--monitor-channel", choices=bv.CHANNELS, default="combined")
+    pr.add_argument("--monitor-baud", type=int, default=57600, metavar="BAUD", help="default 57600")
+    pr.add_argument("--monitor-channel", choices=bv.CHANNELS, default="combined",
+                    help="trend block shown per sample (default combined; all three are shown at the end)")
     pr.add_argument("--period", type=float, default=1.0, metavar="S", help="monitor request period (default 1 s)")
     pr.add_argument("--seconds", type=float, default=5.0, metavar="S", help="how long to show live values (default 5)")
     pr.add_argument("--capture", metavar="FILE", help="write every byte in both directions to FILE")
