@@ -139,7 +139,7 @@ class SerialPump(Pump):
         self._identity_sent = True
         v = getattr(self.driver, "version", None)
         if v is not None and self.link.sink is not None:
-            self.link.sink("INFO", "pump_identity", f"pump on {self.driver.port}: {v.text}",
+            self.link.sink("INFO", "device_identity", f"pump on {self.driver.port}: {v.text}",
                            {"device": "pump", "port": self.driver.port, "model": v.model, "firmware": v.firmware})
 
     async def close(self) -> None:
@@ -184,7 +184,7 @@ class SerialMonitor(MarkerSource):
         self._identity_sent = True
         if self.link.sink is not None:
             dsc = info["dsc"]
-            self.link.sink("INFO", "monitor_identity",
+            self.link.sink("INFO", "device_identity",
                            f"monitor on {self.driver.port}: DSC id {dsc['dsc_id']}, PIC id {dsc['pic_id']}, "
                            f"{dsc['channels']} channel(s), {info['body_bytes']}-byte bodies, "
                            f"{info['channel']} trend block", {"device": "monitor", "port": self.driver.port, **info})

@@ -178,9 +178,10 @@ def test_daemon_capture_is_transparent_and_replays(tmp_path, capsys):
     assert "MALFORMED" not in out
     # the instruments' identities are in the session record
     with SessionRecord(tmp_path / "rec.sqlite", readonly=True) as rec:
-        ev = {e["kind"]: e for e in rec.events(rec.sessions()[-1].id)}
-    assert "NE1000V3.93" in ev["pump_identity"]["message"]
-    assert "DSC id 33" in ev["monitor_identity"]["message"] and "combined trend block" in ev["monitor_identity"]["message"]
+        ev = {e["message"].split(" on ")[0]: e for e in rec.events(rec.sessions()[-1].id)
+              if e["kind"] == "device_identity"}
+    assert "NE1000V3.93" in ev["pump"]["message"]
+    assert "DSC id 33" in ev["monitor"]["message"] and "combined trend block" in ev["monitor"]["message"]
 
 
 def test_capture_needs_the_serial_transport(capsys, tmp_path):
