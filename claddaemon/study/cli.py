@@ -12,6 +12,7 @@ from ..control.design import KINDS, PAPER_DESIGNS, ControllerDesign, DesignBasis
 from ..model import NOMINAL
 from ..scenario import PAPER, ScenarioError, load_scenario
 from .paper import PAPER_TUS, PAPER_VS, paper_findings, write_outputs
+from .chunks import CHUNK_LANES
 from .engine import ENGINES, default_engine
 from .progress import Progress
 from .runner import run_study
@@ -45,6 +46,16 @@ def check_out_dir(out: Path) -> None:
         raise OutDirError(f"--out {out}: cannot write there ({e.strerror or e})") from None
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive whole number")
+    return v
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="claddaemon study", description="Batch closed-loop studies over a cohort.")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -65,6 +76,11 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--engine", choices=list(ENGINES), default=None,
                        help="numba: the compiled kernel (default when numba is installed); "
                             "numpy: the reference engine (the daemon's code path)")
+        q.add_argument("--chunk-lanes", type=_positive_int, default=CHUNK_LANES, metavar="N",
+                       help=f"lanes simulated at once (memory: about N x ticks x 48 bytes; default {CHUNK_LANES})")
+        q.add_argument("--max-memory", type=float, metavar="GIB",
+                       help="refuse a run whose estimated peak memory exceeds this (default: 80 %% of the "
+                            "memory available now)")
         if name == "run":
             q.add_argument("--design", type=_design, action="append", metavar="SPEC",
                            help="pid | lqg:RHO | ilqg:RHO:KI (repeatable; default: the paper's five)")
@@ -108,8 +124,9 @@ def main(argv=None) -> int:
           f"(nominal + {len(cohort)}), scenario {scenario.name!r}, seed {a.seed}, engine {engine}", file=sys.stderr)
     progress = Progress()
     try:
-        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, traces=True, progress=progress,
-                        engine=engine)
+        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, progress=progress,
+                        engine=engine, chunk_lanes=a.chunk_lanes,
+                        memory_limit=None if a.max_memory is None else int(a.max_memory * (1 << 30)))
     except ValueError as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2

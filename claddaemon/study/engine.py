@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Sequence
 import time as _time
 
 import numpy as np
@@ -51,7 +52,7 @@ class Lane:
 
 @dataclasses.dataclass
 class LaneResults:
-    lanes: list[Lane]
+    lanes: "Sequence[Lane]"  # a list, or a chunks.LaneGrid
     timing: Timing
     plan: SessionPlan
     metrics: dict[str, np.ndarray]
@@ -61,6 +62,7 @@ class LaneResults:
     u_c: np.ndarray | None = None
     sim_seconds: float = 0.0  # wall time of the simulation (no metrics, no noise generation)
     sim_cpu_seconds: float = 0.0  # the same as CPU time of this thread (robust on a loaded machine)
+    summaries: dict = dataclasses.field(default_factory=dict)  # {(design, T_u s, V): plots.TraceSummary}
 
     @property
     def patient_steps(self) -> int:

@@ -35,9 +35,13 @@ def session_metrics(t, y, y_sp, u, window) -> dict[str, np.ndarray]:
 
 
 def lane_metrics(t, y, y_sp, u, window) -> dict[str, np.ndarray]:
-    """The metrics on the lanes-first layout: y, u (n, ticks) C-contiguous (each lane's trace one
-    contiguous row: the medians partition rows in place, 2-3x faster than ticks-first);
-    y_sp (ticks,) or (n, ticks); window (ticks,) bool."""
+    """The metrics on the lanes-first layout: y, u (n, ticks) (each lane's trace one contiguous
+    row); y_sp (ticks,) or (n, ticks); window (ticks,) bool.
+
+    The medians are in-place partitions of rows (_median_rows), after the order-dependent
+    divergence has been taken: 5-8x faster than np.median on ticks-first arrays, with the same
+    values (equal to np.median's, tested).
+    """
     y = np.asarray(y, dtype=float)
     u = np.asarray(u, dtype=float)
     w = np.asarray(window, dtype=bool)
@@ -48,16 +52,31 @@ def lane_metrics(t, y, y_sp, u, window) -> dict[str, np.ndarray]:
     pe *= 100.0
     pe /= ysp_w
     ape = np.abs(pe)
-    mdpe = np.median(pe, axis=1)
-    mdape = np.median(ape, axis=1)
-    pe -= mdpe[:, None]
-    np.abs(pe, out=pe)
-    wobble = np.median(pe, axis=1)
     th = np.asarray(t, dtype=float)[w] / 60.0
     thc = th - th.mean()
-    divergence = (ape @ thc - ape.mean(axis=1) * thc.sum()) / (thc ** 2).sum()
+    # einsum, not ape @ thc: a BLAS product may round a row differently with the number of rows
+    divergence = (np.einsum("ij,j->i", ape, thc) - ape.mean(axis=1) * thc.sum()) / (thc ** 2).sum()
+    time_in_band = 100.0 * np.count_nonzero(ape <= 10.0, axis=1) / ape.shape[1]
+    mdape = _median_rows(ape)  # reorders ape and pe within rows: only order-free statistics below
+    mdpe = _median_rows(pe)
+    pe -= mdpe[:, None]
+    np.abs(pe, out=pe)
+    wobble = _median_rows(pe)
     return {
         "inacc": mdape, "bias": mdpe, "uavg": np.mean(u, axis=1),
         "mdpe": mdpe, "mdape": mdape, "wobble": wobble, "divergence": divergence,
-        "time_in_band": 100.0 * np.count_nonzero(ape <= 10.0, axis=1) / ape.shape[1],
+        "time_in_band": time_in_band,
     }
+
+
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=1), partitioning a's rows in place (NaN in a row gives NaN, as np.median)."""
+    m = a.shape[1]
+    if m == 0:
+        return np.full(a.shape[0], np.nan)
+    h = m // 2
+    bad = np.isnan(a).any(axis=1)
+    a.partition(h, axis=1)  # one kth: several are many times slower
+    med = a[:, h].copy() if m % 2 else (a[:, :h].max(axis=1) + a[:, h]) / 2.0
+    med[bad] = np.nan
+    return med

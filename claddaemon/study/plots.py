@@ -159,9 +159,12 @@ def cond_label(Tu, V) -> str:
 
 
 def cell_summaries(res) -> dict:
-    """{(design, T_u s, V): TraceSummary} for every cell of a study with traces."""
+    """{(design, T_u s, V): TraceSummary} for every cell of a study with traces or summaries."""
     cells = {}
     for g in res.groups:
+        if getattr(g, "summaries", None):  # a chunked study keeps only these (study/chunks.py)
+            cells.update(g.summaries)
+            continue
         if g.y is None:
             continue
         for d in dict.fromkeys(ln.design for ln in g.lanes):

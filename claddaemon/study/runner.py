@@ -5,14 +5,18 @@ from __future__ import annotations
 import csv
 import dataclasses
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 
 from ..control.design import ControllerDesign, DesignBasis
 from ..model import NOMINAL, Patient
 from ..scenario import Scenario
-from ..session import Timing
-from .engine import Lane, LaneResults, run_lanes
+from ..session import SessionPlan, Timing
+from .chunks import (CHUNK_LANES, KEEP_PATIENTS, ChunkResult, LaneGrid, assemble, available_memory,
+                     estimate_bytes, keep_patients, plan_chunks, run_chunk)
+from .engine import Lane, LaneResults, default_engine, run_lanes
+from .plots import averaging_step
 
 SESSION_COLUMNS = ["controller", "rho", "KI", "Tu_s", "V", "patient", "inacc", "bias", "uavg",
                    "mdpe", "mdape", "wobble", "divergence", "time_in_band"]
@@ -26,64 +30,131 @@ class StudyResult:
     sim_seconds: float
     patient_steps: int
     sim_cpu_seconds: float = 0.0
+    memory_estimate: int = 0  # bytes, check_memory's estimate of the peak
 
-    def session_rows(self) -> list[dict]:
-        rows = []
+    def session_rows(self) -> Iterator[dict]:
+        """One row per session (lazily: a 10^6-lane study is not held as dicts)."""
         for g in self.groups:
+            cols = {k: np.asarray(g.metrics[k]) for k in SESSION_COLUMNS[6:]}
             for i, ln in enumerate(g.lanes):
                 d = ln.design
-                rows.append({
+                yield {
                     "controller": d.kind, "rho": d.rho if d.rho is not None else "", "KI": d.KI if d.kind == "ilqg" else "",
                     "Tu_s": g.timing.Tu_s, "V": ln.V, "patient": ln.patient.id,
-                    **{k: float(g.metrics[k][i]) for k in SESSION_COLUMNS[6:]},
-                })
-        return rows
+                    **{k: float(v[i]) for k, v in cols.items()},
+                }
 
     def table_rows(self, include_nominal: bool = False) -> list[dict]:
         """Median (min, max) over the cohort per configuration (nominal excluded, as in the paper)."""
-        rows = self.session_rows()
+        sel: dict = {}
+        for g in self.groups:
+            if isinstance(g.lanes, LaneGrid):
+                P = len(g.lanes.patients)
+                coh = np.array([include_nominal or p.id != NOMINAL.id for p in g.lanes.patients])
+                for c, (d, V) in enumerate(g.lanes.configs):
+                    idx = np.flatnonzero(coh) + c * P
+                    sel.setdefault(_table_key(d, g.timing.Tu_s, V), []).append((g, idx))
+            else:
+                per: dict = {}
+                for i, ln in enumerate(g.lanes):
+                    if include_nominal or ln.patient.id != NOMINAL.id:
+                        per.setdefault(_table_key(ln.design, g.timing.Tu_s, ln.V), []).append(i)
+                for key, idx in per.items():
+                    sel.setdefault(key, []).append((g, np.array(idx)))
         out = []
-        keys = []
-        for r in rows:
-            key = (r["controller"], r["rho"], r["KI"], r["Tu_s"], r["V"])
-            if key not in keys:
-                keys.append(key)
-        for key in keys:
-            sel = [r for r in rows if (r["controller"], r["rho"], r["KI"], r["Tu_s"], r["V"]) == key
-                   and (include_nominal or r["patient"] != NOMINAL.id)]
+        for key, parts in sel.items():
             row = dict(zip(TABLE_COLUMNS[:5], key))
             for m in ("inacc", "bias", "uavg"):
-                v = np.array([r[m] for r in sel])
+                v = np.concatenate([np.asarray(g.metrics[m])[idx] for g, idx in parts])
                 row[f"{m}_med"], row[f"{m}_min"], row[f"{m}_max"] = float(np.median(v)), float(v.min()), float(v.max())
             out.append(row)
         return out
 
 
+def _table_key(d: ControllerDesign, Tu_s: float, V: float) -> tuple:
+    return (d.kind, d.rho if d.rho is not None else "", d.KI if d.kind == "ilqg" else "", Tu_s, V)
+
+
 def run_study(patients: list[Patient], designs: list[ControllerDesign], Tus_s: list[float], Vs: list[float],
               scenario: Scenario, seed: int = 0, basis: DesignBasis | None = None, Ty_s: float | None = None,
-              traces: bool = True, progress=None, engine: str | None = None) -> StudyResult:
-    """All (design, T_u, V, patient) sessions; lanes of one T_u run together.
+              traces: bool = False, progress=None, engine: str | None = None, chunk_lanes: int = CHUNK_LANES,
+              keep: int = KEEP_PATIENTS, scheduler=None, memory_limit: int | None = None) -> StudyResult:
+    """All (design, T_u, V, patient) sessions.
 
-    progress(fraction_done, label) is called during the run; engine: see engine.run_lanes.
+    traces=False (flat memory, study/chunks.py): patients run in chunks of about `chunk_lanes`
+    lanes; only metrics and the figures' summaries (bands and sample over `keep` patients) are
+    kept.  traces=True: each T_u group in one piece with every trace kept (LaneResults.y, .u).
+    scheduler: a study.cluster scheduler (chunks as dask tasks), else this process.
+    A run that would not fit in memory_limit bytes (default: 80 % of the available memory) is
+    refused up front with ValueError.  progress(fraction_done, label) is called during the run.
     """
-    groups = []
+    engine = engine or default_engine()
+    configs = [(d, V) for d in designs for V in Vs]
+    timings = [Timing(Tu, Ty_s, Vs[0]) for Tu in Tus_s]
+    plans = [SessionPlan(scenario, t) for t in timings]
+    steps_dec = [averaging_step(p.n_ticks, t.Tu_s) for p, t in zip(plans, timings)]
+    kept = keep_patients(patients, keep)
+    need = check_memory(len(configs), len(patients), plans, steps_dec, kept.size, chunk_lanes, traces, memory_limit)
     sim = cpu = 0.0
-    steps = 0
-    total = len(Tus_s)
-    for gi, Tu in enumerate(Tus_s):
-        lanes = [Lane(p, d, V) for d in designs for V in Vs for p in patients]
-        cb = None if progress is None else (lambda f, gi=gi, Tu=Tu: progress((gi + f) / total, f"T_u = {Tu:g} s"))
-        r = run_lanes(lanes, scenario, Timing(Tu, Ty_s, Vs[0]), seed, basis, traces=traces, progress=cb, engine=engine)
-        groups.append(r)
-        sim += r.sim_seconds
-        cpu += r.sim_cpu_seconds
-        steps += r.patient_steps
+    steps = sum(p.n_ticks for p in plans) * len(configs) * len(patients)
+    groups = []
+    if traces:
+        total = len(Tus_s)
+        for gi, (Tu, timing) in enumerate(zip(Tus_s, timings)):
+            lanes = [Lane(p, d, V) for d, V in configs for p in patients]
+            cb = None if progress is None else (lambda f, gi=gi, Tu=Tu: progress((gi + f) / total, f"T_u = {Tu:g} s"))
+            r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, progress=cb, engine=engine)
+            groups.append(r)
+            sim += r.sim_seconds
+            cpu += r.sim_cpu_seconds
+    else:
+        tasks = []
+        for gi, timing in enumerate(timings):
+            for s, e in plan_chunks(len(configs), len(patients), chunk_lanes):
+                tasks.append((gi, s, patients[s:e], configs, scenario, timing, seed, basis, engine, kept,
+                              steps_dec[gi]))
+        done: list[list[ChunkResult]] = [[] for _ in timings]
+
+        def collect(c: ChunkResult, n_done: int):
+            done[c.gi].append(c)
+            if progress is not None:
+                progress(n_done / len(tasks), f"chunk {n_done}/{len(tasks)}")
+
+        if scheduler is None:
+            for i, t in enumerate(tasks):
+                collect(run_chunk(*t), i + 1)
+        else:
+            scheduler.run(run_chunk, tasks, collect)
+        for gi, (timing, plan) in enumerate(zip(timings, plans)):
+            g = assemble(done[gi], LaneGrid(designs, Vs, patients), timing, plan, kept, steps_dec[gi])
+            groups.append(g)
+            sim += g.sim_seconds
+            cpu += g.sim_cpu_seconds
     if progress is not None:
         progress(1.0, "done")
-    return StudyResult(groups, sim, steps, cpu)
+    return StudyResult(groups, sim, steps, cpu, need)
 
 
-def write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
+def check_memory(n_configs: int, n_patients: int, plans: list[SessionPlan], steps_dec: list[int], n_kept: int,
+                 chunk_lanes: int, traces: bool, memory_limit: int | None = None) -> int:
+    """Estimated peak bytes of a study; ValueError (with the estimate) if it exceeds the limit."""
+    chunk_patients = max(1, chunk_lanes // max(1, n_configs))
+    parts = [estimate_bytes(n_configs, n_patients, p.n_ticks, p.n_samples, chunk_patients, n_kept,
+                            p.n_ticks // s, traces) for p, s in zip(plans, steps_dec)]
+    need = max(p["chunk"] for p in parts) + sum(p["metrics"] + p["kept"] for p in parts) + (200 << 20)
+    limit = memory_limit if memory_limit is not None else int(0.8 * available_memory())
+    if need > limit:
+        gib = 1 << 30
+        how = ("keep fewer traces (no --traces) or fewer patients" if traces else
+               "fewer patients or configurations per run (the metric arrays grow with the lanes)")
+        layout = "all traces kept" if traces else f"chunks of {n_configs * chunk_patients} lanes"
+        raise ValueError(f"this study needs about {need / gib:.1f} GiB of memory ({n_configs} configurations x "
+                         f"{n_patients} patients x {len(plans)} T_u; {layout}), {limit / gib:.1f} GiB may be "
+                         f"used: {how}")
+    return need
+
+
+def write_csv(path: Path, rows: Iterable[dict], columns: list[str]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()

@@ -1,0 +1,178 @@
+"""Flat-memory studies: the lanes of a T_u group run in chunks of patients.
+
+A study's lanes are (design, V) configurations x patients.  A chunk is a block
+of consecutive patients with every configuration (so each patient's plant
+discretisation and noise stream are made once per T_u).  Each chunk returns
+only its per-lane metrics and, for a bounded set of patients (the nominal and
+an evenly spread sample, `keep_patients`), its y and u traces as block means
+for the figures; the traces of everything else are dropped as the chunk
+finishes.  Peak memory is therefore one chunk's traces plus the metric arrays
+(8 floats per lane) plus the kept sample, whatever the cohort size.
+
+`run_chunk` is a plain function of picklable arguments: the single-process
+runner and the dask scheduler (study/cluster.py) call the same function, and a
+lane's numbers do not depend on its chunk (engine.py), so results are identical.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from ..control.design import ControllerDesign, DesignBasis
+from ..model import NOMINAL, Patient
+from ..scenario import Scenario
+from ..session import SessionPlan, Timing
+from .engine import Lane, LaneResults, run_lanes
+from .metrics import METRICS
+
+KEEP_PATIENTS = 1000  # cohort patients whose (averaged) traces feed the figures' bands and sample
+CHUNK_LANES = 1024  # lanes per chunk (about 60 MB per trace array at 7200 ticks)
+
+
+class LaneGrid(Sequence):
+    """The lanes (design, V, patient) of a T_u group in configuration-major order, made on demand.
+
+    lane i = config i // n_patients (design-major, then V), patient i % n_patients.
+    """
+
+    def __init__(self, designs: list[ControllerDesign], Vs: list[float], patients: list[Patient]):
+        self.designs, self.Vs, self.patients = list(designs), list(Vs), list(patients)
+        self.configs = [(d, V) for d in self.designs for V in self.Vs]
+
+    def __len__(self) -> int:
+        return len(self.configs) * len(self.patients)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        d, V = self.configs[i // len(self.patients)]
+        return Lane(self.patients[i % len(self.patients)], d, V)
+
+    def __iter__(self) -> Iterator[Lane]:
+        for d, V in self.configs:
+            for p in self.patients:
+                yield Lane(p, d, V)
+
+
+def keep_patients(patients: list[Patient], k: int = KEEP_PATIENTS) -> np.ndarray:
+    """Indices of the patients whose traces are kept: the nominal and k cohort patients spread evenly."""
+    nom = [i for i, p in enumerate(patients) if p.id == NOMINAL.id]
+    coh = np.array([i for i, p in enumerate(patients) if p.id != NOMINAL.id], dtype=np.int64)
+    if coh.size > k:
+        coh = coh[np.unique(np.linspace(0, coh.size - 1, k).round().astype(np.int64))]
+    return np.sort(np.concatenate([np.array(nom, dtype=np.int64), coh]))
+
+
+@dataclasses.dataclass
+class ChunkResult:
+    """metrics {name: (n_configs, block)}; kept patient indices (m,) and their averaged traces
+    y_dec, u_dec (n_configs, m, points) float32; simulation wall/CPU seconds."""
+
+    gi: int
+    start: int
+    metrics: dict
+    kept: np.ndarray
+    y_dec: np.ndarray
+    u_dec: np.ndarray
+    sim_seconds: float
+    sim_cpu_seconds: float
+
+
+def block_means(a: np.ndarray, step: int) -> np.ndarray:
+    """Means over consecutive blocks of `step` ticks along the last axis (plots._decimate, lanes-first)."""
+    n = (a.shape[-1] // step) * step
+    return a[..., :n].reshape(*a.shape[:-1], n // step, step).mean(axis=-1)
+
+
+def run_chunk(gi: int, start: int, patients: list[Patient], configs: list[tuple[ControllerDesign, float]],
+              scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis, engine: str | None,
+              kept: np.ndarray, step: int) -> ChunkResult:
+    """Run patients[...] (the block starting at global patient index `start`) under every config."""
+    lanes = [Lane(p, d, V) for d, V in configs for p in patients]
+    r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=engine)
+    nc, b = len(configs), len(patients)
+    metrics = {k: np.asarray(v).reshape(nc, b) for k, v in r.metrics.items()}
+    loc = kept[(kept >= start) & (kept < start + b)] - start
+    y = np.asarray(r.y).T.reshape(nc, b, -1)[:, loc]  # (configs, m, ticks)
+    u = np.asarray(r.u).T.reshape(nc, b, -1)[:, loc]
+    return ChunkResult(gi, start, metrics, loc + start, block_means(y, step).astype(np.float32),
+                       block_means(u, step).astype(np.float32), r.sim_seconds, r.sim_cpu_seconds)
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (MemAvailable), or a large number if unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62
+
+
+def estimate_bytes(n_configs: int, n_patients: int, n_ticks: int, n_samples: int, chunk_patients: int,
+                   n_kept: int, points: int, full_traces: bool) -> dict[str, int]:
+    """Peak memory of one T_u group, by part (bytes).
+
+    chunk: y, u, y_true (8 B per lane-tick) + the metrics' temporaries (about 3 more) + noise;
+    metrics: 8 floats per lane; kept: 2 float32 traces per kept lane and point;
+    full_traces: the numpy-engine layout that keeps 4 traces of every lane (traces=True).
+    """
+    lanes = n_configs * n_patients
+    chunk_lanes = n_configs * min(chunk_patients, n_patients)
+    out = {"chunk": chunk_lanes * n_ticks * 8 * 6 + min(chunk_patients, n_patients) * n_samples * 8,
+           "metrics": lanes * len(METRICS) * 8 * 2,
+           "kept": n_configs * n_kept * points * 4 * 2 * 2}
+    if full_traces:
+        out["chunk"] = lanes * n_ticks * 8 * 7
+    return out
+
+
+def plan_chunks(n_configs: int, n_patients: int, chunk_lanes: int = CHUNK_LANES) -> list[tuple[int, int]]:
+    """(start, stop) patient blocks of about chunk_lanes lanes each."""
+    b = max(1, chunk_lanes // max(1, n_configs))
+    return [(s, min(s + b, n_patients)) for s in range(0, n_patients, b)]
+
+
+def assemble(gi_results: list[ChunkResult], grid: LaneGrid, timing: Timing, plan: SessionPlan,
+             kept: np.ndarray, step: int) -> LaneResults:
+    """One T_u group's LaneResults (metrics of every lane, summaries for the figures, no full traces)."""
+    from .plots import summarise_traces
+
+    nc, P = len(grid.configs), len(grid.patients)
+    metrics = {k: np.empty((nc, P)) for k in METRICS}
+    y_dec = np.zeros((nc, kept.size, plan.n_ticks // step), dtype=np.float32)
+    u_dec = np.zeros_like(y_dec)
+    pos = {int(p): i for i, p in enumerate(kept)}
+    sim = cpu = 0.0
+    for c in gi_results:
+        b = next(iter(c.metrics.values())).shape[1]
+        for k in METRICS:
+            metrics[k][:, c.start:c.start + b] = c.metrics[k]
+        if c.kept.size:
+            ix = [pos[int(p)] for p in c.kept]
+            y_dec[:, ix], u_dec[:, ix] = c.y_dec, c.u_dec
+        sim += c.sim_seconds
+        cpu += c.sim_cpu_seconds
+    nominal = np.array([grid.patients[int(p)].id == NOMINAL.id for p in kept])
+    t_dec = block_means(plan.t, step)
+    ysp_dec = block_means(plan.y_sp, step)
+    summaries = {}
+    for ci, (d, V) in enumerate(grid.configs):
+        s = summarise_traces(t_dec, ysp_dec, y_dec[ci].T.astype(float), u_dec[ci].T.astype(float), nominal,
+                             timing.Tu_s, step=1)
+        summaries[(d, timing.Tu_s, V)] = dataclasses.replace(s, t=t_dec, y_sp=ysp_dec, step=step)
+    return LaneResults(grid, timing, plan, {k: v.reshape(-1) for k, v in metrics.items()}, sim_seconds=sim,
+                       sim_cpu_seconds=cpu, summaries=summaries)
