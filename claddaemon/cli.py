@@ -122,6 +122,10 @@ def main(argv=None) -> int:
         from .study.cli import main as study_main
 
         return study_main(argv[1:])
+    if argv and argv[0] == "cohort":
+        from .cohort_cli import main as cohort_main
+
+        return cohort_main(argv[1:])
     if argv and argv[0] == "ctl":
         from .ctl import main as ctl_main
 

@@ -12,6 +12,8 @@ import importlib.resources
 import math
 from pathlib import Path
 
+import numpy as np
+
 from .model import GAMMA_NOMINAL, NOMINAL, X50_NOMINAL, Patient, schnider_rates
 
 REQUIRED = ("id", "age_yr", "height_cm", "weight_kg", "sex")
@@ -101,3 +103,65 @@ def find_patient(patient_id: str, cohort: list[Patient] | None = None) -> Patien
             return p
     ids = ", ".join(p.id for p in cohort[:10])
     raise CohortError(f"no patient {patient_id!r} in the cohort (ids: nominal, {ids}{', ...' if len(cohort) > 10 else ''})")
+
+
+# Covariate box of the Schnider 1998 PK model (its volunteers as commonly cited: age 25-81 yr,
+# weight 44-123 kg, height 155-196 cm), and the James lean-body-mass formula's useful range: LBM
+# stops rising with weight at BMI 1.1e4/256 = 43 (men), 1.07e4/296 = 36 (women) kg/m^2.
+SCHNIDER_RANGES = {"age_yr": (25.0, 81.0), "height_cm": (155.0, 196.0), "weight_kg": (44.0, 123.0)}
+JAMES_BMI_MAX = {"M": 1.1e4 / 256.0, "F": 1.07e4 / 296.0}
+
+
+def sample_cohort(like: list[Patient], n: int, seed: int = 0, prefix: str = "s") -> list[Patient]:
+    """n virtual patients with the covariate distribution of the cohort `like`.
+
+    Method: the sex is drawn with the cohort's proportion; per sex, (age, ln height, ln weight)
+    is multivariate normal with that sex's sample mean and covariance in `like` (the log makes
+    height and weight positive and right-skewed, and keeps their correlation); draws outside
+    SCHNIDER_RANGES or above JAMES_BMI_MAX are rejected and redrawn (truncation).  Covariates
+    are rounded to 0.1.  PD parameters are the nominal ones (as in the source cohort unless it
+    carries per-patient x50/gamma, which are not sampled).  Reproducible: the same (like, n, seed)
+    give the same patients.  Ids are f"{prefix}{seed}-{i}".
+    """
+    if n < 1:
+        raise CohortError(f"--n {n}: must be at least 1")
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x636F686F7274,)))  # "cohort"
+    by_sex = {s: [p for p in like if p.sex == s] for s in ("M", "F")}
+    usable = {s: ps for s, ps in by_sex.items() if len(ps) >= 4}
+    if not usable:
+        raise CohortError("the source cohort needs at least 4 patients of one sex to estimate a covariance")
+    frac_m = len(by_sex["M"]) / len(like) if len(usable) == 2 else (1.0 if "M" in usable else 0.0)
+    sexes = np.where(rng.random(n) < frac_m, "M", "F")
+    lo = np.array([SCHNIDER_RANGES[c][0] for c in ("age_yr", "height_cm", "weight_kg")])
+    hi = np.array([SCHNIDER_RANGES[c][1] for c in ("age_yr", "height_cm", "weight_kg")])
+    out: list[Patient | None] = [None] * n
+    for s in ("M", "F"):
+        idx = np.flatnonzero(sexes == s)
+        if not idx.size:
+            continue
+        X = np.array([[p.age, np.log(p.height), np.log(p.weight)] for p in usable[s]])
+        mu, cov = X.mean(axis=0), np.cov(X, rowvar=False)
+        got = np.empty((0, 3))
+        for _ in range(1000):
+            z = rng.multivariate_normal(mu, cov, size=max(64, 2 * (idx.size - len(got))), method="cholesky")
+            v = np.column_stack([z[:, 0], np.exp(z[:, 1]), np.exp(z[:, 2])]).round(1)
+            bmi = v[:, 2] / (v[:, 1] / 100.0) ** 2
+            ok = np.all((v >= lo) & (v <= hi), axis=1) & (bmi < JAMES_BMI_MAX[s])
+            got = np.vstack([got, v[ok]])
+            if len(got) >= idx.size:
+                break
+        else:  # pragma: no cover - needs a source cohort almost entirely outside the box
+            raise CohortError(f"the source cohort's {s} covariates lie almost entirely outside the Schnider ranges")
+        for i, (age, h, w) in zip(idx, got[: idx.size]):
+            out[i] = Patient(f"{prefix}{seed}-{i}", float(age), float(h), float(w), s)
+    for p in out:
+        schnider_rates(p)  # every sampled patient gives positive rate constants (ValueError otherwise)
+    return out  # type: ignore[return-value]
+
+
+def write_cohort(patients: list[Patient], f) -> None:
+    """Write patients as a cohort CSV (the columns load_cohort reads) to the text stream f."""
+    w = csv.writer(f, lineterminator="\n")
+    w.writerow(REQUIRED)
+    for p in patients:
+        w.writerow([p.id, f"{p.age:g}", f"{p.height:g}", f"{p.weight:g}", p.sex])

@@ -90,3 +90,16 @@ def test_row_medians_equal_numpys(m):
     ref = np.median(a, axis=1)
     got = _median_rows(a.copy())
     assert np.array_equal(np.isnan(ref), np.isnan(got)) and np.array_equal(ref[~np.isnan(ref)], got[~np.isnan(got)])
+
+
+@pytest.mark.parametrize("m", [1, 2, 7, 10, 7140])
+def test_kernel_median_equals_numpys(m):
+    from claddaemon.study import kernel
+
+    if not kernel.AVAILABLE:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(m)
+    a = rng.standard_normal(m).round(1)
+    assert kernel._median_inplace(a.copy()) == np.median(a)
+    a[m // 2] = np.nan
+    assert np.isnan(kernel._median_inplace(a.copy()))

@@ -156,3 +156,13 @@ def test_the_kernel_cache_is_written_where_numba_cache_dir_says(tmp_path):
     assert any(p.suffix == ".nbi" for p in (tmp_path / "nc").rglob("*"))
     second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
     assert "pid_kernel" in second.stdout and "(cache)" in second.stdout, second.stdout
+
+
+def test_the_fused_metrics_equal_the_numpy_metrics_on_the_same_traces(paper_group):
+    from claddaemon.study.metrics import lane_metrics
+
+    lanes, (k, _) = paper_group
+    ref = lane_metrics(k.plan.t, np.ascontiguousarray(k.y.T), k.plan.y_sp, np.ascontiguousarray(k.u.T),
+                       ~k.plan.induction)
+    for m in ref:
+        np.testing.assert_allclose(k.metrics[m], ref[m], rtol=1e-12, atol=1e-13, err_msg=m)

@@ -27,7 +27,7 @@ from ..control.lqg_design import measurement_variance
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing, control_step, saturate
 from . import kernel as _kernel
-from .metrics import lane_metrics, session_metrics
+from .metrics import METRICS, lane_metrics, session_metrics
 
 log = logging.getLogger(__name__)
 ENGINES = ("numba", "numpy")
@@ -244,6 +244,18 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
         if progress is not None:
             progress((gi + 1) / len(groups))
     ysig = Y if scenario.metric_signal == "measured" else YT
-    metrics = lane_metrics(plan.t, ysig, plan.y_sp, U, ~plan.induction)
+    metrics = _kernel_metrics(plan, ysig, U)
     return LaneResults(lanes, timing, plan, metrics, Y.T if traces else None, YT.T if traces else None,
                        U.T if traces else None, None, sim_s, sim_c)
+
+
+def _kernel_metrics(plan: SessionPlan, y: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+    """metrics.lane_metrics, fused per lane in the kernel (the window is the closed-loop suffix)."""
+    w = ~plan.induction
+    k0 = plan.first_closed
+    if not (np.all(w[k0:]) and not np.any(w[:k0])) or k0 >= plan.n_ticks:
+        return lane_metrics(plan.t, y, plan.y_sp, u, w)
+    th = plan.t[w] / 60.0
+    out = np.empty((y.shape[0], len(METRICS)))
+    _kernel.metrics_kernel(y, u, np.ascontiguousarray(plan.y_sp, dtype=float), k0, th - th.mean(), out)
+    return {k: out[:, i].copy() for i, k in enumerate(METRICS)}

@@ -10,7 +10,8 @@ derivative (control.pid) and LQG/ILQG with the steady-state Kalman filter
 All parameters are taken from the very controller objects the numpy engine
 builds (control.design.build_controllers), so designs cannot drift apart.
 
-Lanes are independent: each lane runs all its steps with its state in
+The session metrics (metrics.lane_metrics) are fused too (metrics_kernel: one lane's trace at a
+time, in cache).  Lanes are independent: each lane runs all its steps with its state in
 registers, and writes its marker y and applied rate u lanes-first (lane, tick)
 for the metrics.  The result of a lane therefore does not depend on which other
 lanes share its chunk (a chunk, a dask task, or a single-session rerun give
@@ -327,3 +328,88 @@ def compile_report() -> str:
     parts = [f"{k} {t:.2f} s ({'cache' if c else 'compiled'})" for k, (t, c) in _COMPILE.items()]
     where = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside claddaemon/study/kernel.py"
     return "numba kernel first call (incl. compile or cache load, cache in " + where + "): " + ", ".join(parts)
+
+
+@njit(cache=True)
+def _median_inplace(a):
+    """np.median of a 1-d array, reordering it (quickselect at the middle; NaN -> NaN)."""
+    m = a.shape[0]
+    for i in range(m):
+        if np.isnan(a[i]):
+            return np.nan
+    h = m // 2
+    lo = 0
+    hi = m - 1
+    while lo < hi:  # Hoare selection of the h-th smallest
+        piv = a[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < piv:
+                i += 1
+            while a[j] > piv:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if h <= j:
+            hi = j
+        elif h >= i:
+            lo = i
+        else:
+            break
+    mid = a[h]
+    if m % 2 == 1:
+        return mid
+    below = a[0]
+    for i in range(1, h):
+        if a[i] > below:
+            below = a[i]
+    return (below + mid) / 2.0
+
+
+@njit(cache=True)
+def metrics_kernel(Y, U, ysp, k0, thc, out):
+    """metrics.lane_metrics per lane, fused: Y, U (n, ticks); window = ticks k0..end (closed loop);
+    thc (window,) centred time in h; out (n, 8) in metrics.METRICS order
+    (inacc, bias, uavg, mdpe, mdape, wobble, divergence, time_in_band)."""
+    n, T = Y.shape
+    m = T - k0
+    pe = np.empty(m)
+    ape = np.empty(m)
+    s2 = 0.0
+    st = 0.0
+    for j in range(m):
+        s2 += thc[j] * thc[j]
+        st += thc[j]
+    for ln in range(n):
+        sa = 0.0
+        sat = 0.0
+        band = 0
+        for j in range(m):
+            v = (Y[ln, k0 + j] - ysp[k0 + j]) * 100.0 / ysp[k0 + j]
+            pe[j] = v
+            a = abs(v)
+            ape[j] = a
+            sa += a
+            sat += a * thc[j]
+            if a <= 10.0:
+                band += 1
+        su = 0.0
+        for k in range(T):
+            su += U[ln, k]
+        mdape = _median_inplace(ape)
+        mdpe = _median_inplace(pe)
+        for j in range(m):
+            pe[j] = abs(pe[j] - mdpe)
+        out[ln, 0] = mdape
+        out[ln, 1] = mdpe
+        out[ln, 2] = su / T
+        out[ln, 3] = mdpe
+        out[ln, 4] = mdape
+        out[ln, 5] = _median_inplace(pe)
+        out[ln, 6] = (sat - sa / m * st) / s2
+        out[ln, 7] = 100.0 * band / m
