@@ -66,9 +66,13 @@ def _peak(n_patients: int) -> int:
 
 
 def test_peak_memory_does_not_grow_with_the_cohort():
+    _peak(4)  # warm-up: kernel compilation/cache load and first-use allocations are not the study's
     small, big = _peak(16), _peak(160)  # 10x the lanes
-    # grows only by the metric arrays (8 floats a lane) and the bookkeeping: far below 10x
-    assert big < 1.3 * small, (small, big)
+    extra_lanes = 5 * (160 - 16)
+    # what grows is the per-lane results only (8 metrics, a few copies while assembling): < 320 B a lane,
+    # against 360 ticks x 8 B x 2 traces = 5.8 kB a lane if traces were kept
+    assert big - small < 320 * extra_lanes, (small, big)
+    assert big < 0.1 * 5 * 160 * 360 * 8 * 2, big
 
 
 def test_a_study_that_would_not_fit_is_refused_up_front_with_the_estimate(tmp_path):

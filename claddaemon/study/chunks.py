@@ -26,7 +26,7 @@ from ..control.design import ControllerDesign, DesignBasis
 from ..model import NOMINAL, Patient
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing
-from .engine import Lane, LaneResults, run_lanes
+from .engine import Lane, LaneResults, default_engine, run_lanes
 from .metrics import METRICS
 
 KEEP_PATIENTS = 1000  # cohort patients whose (averaged) traces feed the figures' bands and sample
@@ -97,12 +97,18 @@ def run_chunk(gi: int, start: int, patients: list[Patient], configs: list[tuple[
               kept: np.ndarray, step: int) -> ChunkResult:
     """Run patients[...] (the block starting at global patient index `start`) under every config."""
     lanes = [Lane(p, d, V) for d, V in configs for p in patients]
-    r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=engine)
     nc, b = len(configs), len(patients)
-    metrics = {k: np.asarray(v).reshape(nc, b) for k, v in r.metrics.items()}
     loc = kept[(kept >= start) & (kept < start + b)] - start
-    y = np.asarray(r.y).T.reshape(nc, b, -1)[:, loc]  # (configs, m, ticks)
-    u = np.asarray(r.u).T.reshape(nc, b, -1)[:, loc]
+    want = (np.arange(nc)[:, None] * b + loc[None, :]).reshape(-1)  # kept lanes, config-major
+    if (engine or default_engine()) == "numba":
+        r = run_lanes(lanes, scenario, timing, seed, basis, traces=want, engine="numba")
+        y = np.asarray(r.y).T.reshape(nc, loc.size, -1) if want.size else np.zeros((nc, 0, r.plan.n_ticks))
+        u = np.asarray(r.u).T.reshape(nc, loc.size, -1) if want.size else np.zeros((nc, 0, r.plan.n_ticks))
+    else:
+        r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=engine)
+        y = np.asarray(r.y).T[want].reshape(nc, loc.size, -1)
+        u = np.asarray(r.u).T[want].reshape(nc, loc.size, -1)
+    metrics = {k: np.asarray(v).reshape(nc, b) for k, v in r.metrics.items()}
     return ChunkResult(gi, start, metrics, loc + start, block_means(y, step).astype(np.float32),
                        block_means(u, step).astype(np.float32), r.sim_seconds, r.sim_cpu_seconds)
 

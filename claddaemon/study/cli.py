@@ -81,6 +81,12 @@ def parser() -> argparse.ArgumentParser:
         q.add_argument("--max-memory", type=float, metavar="GIB",
                        help="refuse a run whose estimated peak memory exceeds this (default: 80 %% of the "
                             "memory available now)")
+        where = q.add_mutually_exclusive_group()
+        where.add_argument("--scheduler", metavar="ADDRESS",
+                           help="run the chunks as tasks on this dask.distributed scheduler (e.g. tcp://10.0.0.5:8786; "
+                                "docs/scaling.md); results are identical to a single-process run")
+        where.add_argument("--workers", type=_positive_int, metavar="N",
+                           help="run the chunks on a local dask cluster of N worker processes (127.0.0.1 only)")
         if name == "run":
             q.add_argument("--design", type=_design, action="append", metavar="SPEC",
                            help="pid | lqg:RHO | ilqg:RHO:KI (repeatable; default: the paper's five)")
@@ -123,13 +129,26 @@ def main(argv=None) -> int:
     print(f"{n} sessions: {len(designs)} designs x T_u {Tus} s x V {Vs} x {len(patients)} patients "
           f"(nominal + {len(cohort)}), scenario {scenario.name!r}, seed {a.seed}, engine {engine}", file=sys.stderr)
     progress = Progress()
+    sched = None
     try:
+        if a.scheduler or a.workers:
+            from .cluster import ClusterError, DaskScheduler
+
+            try:
+                sched = DaskScheduler(address=a.scheduler, workers=a.workers)
+            except ClusterError as e:
+                print(f"claddaemon study: {e}", file=sys.stderr)
+                return 2
+            print(f"dask scheduler {sched.address}, {sched.n_workers()} worker(s)", file=sys.stderr)
         res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, progress=progress,
-                        engine=engine, chunk_lanes=a.chunk_lanes,
+                        engine=engine, chunk_lanes=a.chunk_lanes, scheduler=sched,
                         memory_limit=None if a.max_memory is None else int(a.max_memory * (1 << 30)))
     except ValueError as e:
         print(f"claddaemon study: {e}", file=sys.stderr)
         return 2
+    finally:
+        if sched is not None:
+            sched.close()
     paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup,
                           progress=progress)
     found = paper_findings(res.table_rows())
@@ -140,7 +159,8 @@ def main(argv=None) -> int:
     if engine == "numba":
         from . import kernel
 
-        print(kernel.compile_report(), file=sys.stderr)
+        if kernel.compile_report():  # (empty when the kernels ran in dask workers)
+            print(kernel.compile_report(), file=sys.stderr)
     print(f"simulated {res.patient_steps} patient-steps in {res.sim_seconds:.2f} s "
           f"({1e6 * res.sim_seconds / res.patient_steps:.3f} us per patient-step)", file=sys.stderr)
     for name, p in paths.items():

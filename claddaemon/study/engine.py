@@ -63,6 +63,7 @@ class LaneResults:
     sim_seconds: float = 0.0  # wall time of the simulation (no metrics, no noise generation)
     sim_cpu_seconds: float = 0.0  # the same as CPU time of this thread (robust on a loaded machine)
     summaries: dict = dataclasses.field(default_factory=dict)  # {(design, T_u s, V): plots.TraceSummary}
+    stored: np.ndarray | None = None  # lanes whose traces y, u hold (their columns); None: every lane
 
     @property
     def patient_steps(self) -> int:
@@ -169,8 +170,12 @@ _N_STEPS_ARG = 18  # position of n_steps in the kernels' arguments
 
 
 def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis,
-                traces: bool, progress=None) -> LaneResults:
-    """run_lanes on the compiled kernels: same controllers, noise, plan; traces lanes-first."""
+                traces, progress=None) -> LaneResults:
+    """run_lanes on the compiled kernels: same controllers, noise, plan.
+
+    traces: True (every lane's y, u, y_true), False (none) or an array of lane indices whose
+    y and u are kept (LaneResults.stored); the metrics are computed in the kernel either way.
+    """
     plan = SessionPlan(scenario, timing)
     n = len(lanes)
     T = plan.n_ticks
@@ -203,18 +208,33 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     jfac = np.array([f for _, f in jumps], dtype=float)
     ysp = np.ascontiguousarray(plan.y_sp, dtype=float)
     induction = np.ascontiguousarray(plan.induction)
-    want_yt = traces or scenario.metric_signal == "true"
-    Y = np.empty((n, T))
-    U = np.empty((n, T))
-    YT = np.empty((n, T)) if want_yt else np.empty((0, T))
+    # rows of the trace arrays: kept lanes get their own, the others share a scratch row
+    if traces is True:
+        stored = np.arange(n)
+    elif traces is False or traces is None:
+        stored = np.arange(0)
+    else:
+        stored = np.asarray(traces, dtype=np.int64)
+    rowmap = np.full(n, stored.size, dtype=np.int64)
+    rowmap[stored] = np.arange(stored.size)
+    want_yt = traces is True or scenario.metric_signal == "true"
+    nrow = stored.size + (1 if stored.size < n else 0)
+    Y = np.empty((nrow, T))
+    U = np.empty((nrow, T))
+    YT = np.empty((nrow, T)) if want_yt else np.empty((0, T))
+    # metrics in the kernel: the window must be the closed-loop suffix k0.. (as every plan has)
+    w = ~plan.induction
+    k0 = plan.first_closed
+    fused = k0 < T and bool(np.all(w[k0:])) and not np.any(w[:k0])
+    th = plan.t[k0:] / 60.0
+    thc = th - th.mean() if fused else np.zeros(0)
+    M = np.empty((n, len(METRICS)) if fused else (0, len(METRICS)))
     aw = _kernel.AW_MODES[basis.anti_windup]
     common = (Ad, Bd, x50, gam, e0, emax, unit, z_noise)
     sim_s = sim_c = 0.0
     for gi, (ctrl, sl) in enumerate(groups):
         idx = np.arange(n)[sl]
-        contiguous = isinstance(sl, slice)
-        Yg, Ug = (Y[sl], U[sl]) if contiguous else (np.empty((idx.size, T)), np.empty((idx.size, T)))
-        YTg = (YT[sl] if contiguous else np.empty((idx.size, T))) if want_yt else YT
+        Mg = M[sl] if isinstance(sl, slice) or not fused else np.empty((idx.size, len(METRICS)))
         head = (pat[idx], *common, nscale[idx], dfac, jstep, jfac, ysp, induction, plan.first_closed,
                 plan.steps_per_tick, plan.steps_per_sample, plan.n_steps, ctrl.u_max, u_ind[idx])
         if ctrl.kind == "pid":
@@ -231,22 +251,28 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
                    np.ascontiguousarray(Fm), np.ascontiguousarray(Gm), float(ctrl.est.c4), timing.Tu, aw,
                    _kernel.KF_INPUTS[ctrl.kf_input], bool(ctrl.feedthrough))
             fn, name = _kernel.lqg_kernel, "lqg_kernel"
+        tail = (Y, U, YT, want_yt, rowmap[idx], Mg, k0, thc, scenario.metric_signal == "true")
         warm = list(head)
         warm[_N_STEPS_ARG] = 0  # same types, no steps: compile or load the cache outside the timing
-        _kernel.timed_call(name, fn, *warm, *fam, Yg, Ug, YTg, want_yt)
+        _kernel.timed_call(name, fn, *warm, *fam, *tail)
         t1, c1 = _time.perf_counter(), _time.thread_time()
-        fn(*head, *fam, Yg, Ug, YTg, want_yt)
+        fn(*head, *fam, *tail)
         sim_s, sim_c = sim_s + _time.perf_counter() - t1, sim_c + _time.thread_time() - c1
-        if not contiguous:
-            Y[idx], U[idx] = Yg, Ug
-            if want_yt:
-                YT[idx] = YTg
+        if fused and not isinstance(sl, slice):
+            M[idx] = Mg
         if progress is not None:
             progress((gi + 1) / len(groups))
-    ysig = Y if scenario.metric_signal == "measured" else YT
-    metrics = _kernel_metrics(plan, ysig, U)
-    return LaneResults(lanes, timing, plan, metrics, Y.T if traces else None, YT.T if traces else None,
-                       U.T if traces else None, None, sim_s, sim_c)
+    if fused:
+        metrics = {k: M[:, i].copy() for i, k in enumerate(METRICS)}
+    else:
+        if stored.size < n:
+            raise ValueError("this scenario's metric window is not the closed-loop suffix; keep all traces")
+        ysig = Y if scenario.metric_signal == "measured" else YT
+        metrics = lane_metrics(plan.t, ysig, plan.y_sp, U, w)
+    S = slice(0, stored.size)
+    return LaneResults(lanes, timing, plan, metrics, Y[S].T if stored.size else None,
+                       YT[S].T if (want_yt and traces is True) else None, U[S].T if stored.size else None, None,
+                       sim_s, sim_c, stored=None if traces is True else stored)
 
 
 def _kernel_metrics(plan: SessionPlan, y: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:

@@ -106,16 +106,23 @@ def _hill(x4, x50, gam, e0, emax, unit):
     return e0 + emax * r / (1.0 + r)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jstep, jfac,
                ysp, induction, first_closed, spt, sps, n_steps,
-               umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt):
+               umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue):
     """PID lanes.  pat (n,) patient row of Ad (p,4,4), Bd (p,4), x50, gam, e0, emax, z_noise (p, samples);
     nscale (n,) noise sd; dfac (samples,) output disturbance; jstep/jfac state jumps (sorted);
-    ysp, induction (ticks,); gains (n,); decay = exp(-T_u/T_f); outputs Y, U, YT (n, ticks)."""
+    ysp, induction (ticks,); gains (n,); decay = exp(-T_u/T_f).  Outputs: lane ln's y, u (and the true
+    y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) (lanes whose traces are not kept share a
+    scratch row); its metrics (_metrics_row, on YT if mtrue else Y; window ticks kw0.., centred hours
+    thc) in M[ln] when M has rows."""
     n = pat.shape[0]
     nj = jstep.shape[0]
+    m = ysp.shape[0] - kw0
+    pe = np.empty(max(m, 0))
+    ape = np.empty(max(m, 0))
     for ln in range(n):
+        r = rowmap[ln]
         p = pat[ln]
         x0 = 0.0
         x1 = 0.0
@@ -166,10 +173,10 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                     u = uind[ln]
                 else:
                     u = _sat(uc, um)
-                Y[ln, k] = ym
-                U[ln, k] = u
+                Y[r, k] = ym
+                U[r, k] = u
                 if want_yt:
-                    YT[ln, k] = yt
+                    YT[r, k] = yt
                 if engaged and not wu:
                     z += e * Tu
                 xf = ym + (xf - ym) * a
@@ -183,19 +190,25 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
             x1 = n1
             x2 = n2
             x3 = n3
+        if M.shape[0] > 0 and n_steps > 0:
+            _metrics_row(YT[r] if mtrue else Y[r], U[r], ysp, kw0, thc, pe, ape, M, ln)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jstep, jfac,
                ysp, induction, first_closed, spt, sps, n_steps,
                umax, uind, Kc, KI, L, FF, CX, spi, Fm, Gm, c4, Tu, aw, kf_in, feedthrough,
-               Y, U, YT, want_yt):
+               Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue):
     """LQG/ILQG lanes (KI = 0 for LQG).  Kc, L (n, 4); FF (setpoints, n) = u_sp + K_C x_sp and
     CX (setpoints,) = C x_sp per distinct set point, spi (ticks,) its index; Fm (4,4), Gm (4,)
     the nominal model's ZOH over T_u; kf_in 0 applied, 1 applied-integral, 2 lqg."""
     n = pat.shape[0]
     nj = jstep.shape[0]
+    m = ysp.shape[0] - kw0
+    pe = np.empty(max(m, 0))
+    ape = np.empty(max(m, 0))
     for ln in range(n):
+        r = rowmap[ln]
         p = pat[ln]
         x0 = 0.0
         x1 = 0.0
@@ -271,10 +284,10 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                     u = uind[ln]
                 else:
                     u = _sat(uc, um)
-                Y[ln, k] = ym
-                U[ln, k] = u
+                Y[r, k] = ym
+                U[r, k] = u
                 if want_yt:
-                    YT[ln, k] = yt
+                    YT[r, k] = yt
                 kiz = ki * z
                 if kf_in == 2 and engaged:
                     ukf = uc - kiz
@@ -302,6 +315,8 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
             x1 = n1
             x2 = n2
             x3 = n3
+        if M.shape[0] > 0 and n_steps > 0:
+            _metrics_row(YT[r] if mtrue else Y[r], U[r], ysp, kw0, thc, pe, ape, M, ln)
 
 
 _COMPILE: dict[str, tuple[float, bool]] = {}
@@ -330,7 +345,7 @@ def compile_report() -> str:
     return "numba kernel first call (incl. compile or cache load, cache in " + where + "): " + ", ".join(parts)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _median_inplace(a):
     """np.median of a 1-d array, reordering it (quickselect at the middle; NaN -> NaN)."""
     m = a.shape[0]
@@ -372,44 +387,51 @@ def _median_inplace(a):
 
 
 @njit(cache=True)
-def metrics_kernel(Y, U, ysp, k0, thc, out):
-    """metrics.lane_metrics per lane, fused: Y, U (n, ticks); window = ticks k0..end (closed loop);
-    thc (window,) centred time in h; out (n, 8) in metrics.METRICS order
+def _metrics_row(y, u, ysp, k0, thc, pe, ape, out, ln):
+    """metrics.lane_metrics for one lane: y, u (ticks,); window ticks k0..; thc (window,) centred
+    time in h; pe, ape scratch (window,); out[ln] in metrics.METRICS order
     (inacc, bias, uavg, mdpe, mdape, wobble, divergence, time_in_band)."""
-    n, T = Y.shape
+    T = y.shape[0]
     m = T - k0
-    pe = np.empty(m)
-    ape = np.empty(m)
     s2 = 0.0
     st = 0.0
     for j in range(m):
         s2 += thc[j] * thc[j]
         st += thc[j]
-    for ln in range(n):
-        sa = 0.0
-        sat = 0.0
-        band = 0
-        for j in range(m):
-            v = (Y[ln, k0 + j] - ysp[k0 + j]) * 100.0 / ysp[k0 + j]
-            pe[j] = v
-            a = abs(v)
-            ape[j] = a
-            sa += a
-            sat += a * thc[j]
-            if a <= 10.0:
-                band += 1
-        su = 0.0
-        for k in range(T):
-            su += U[ln, k]
-        mdape = _median_inplace(ape)
-        mdpe = _median_inplace(pe)
-        for j in range(m):
-            pe[j] = abs(pe[j] - mdpe)
-        out[ln, 0] = mdape
-        out[ln, 1] = mdpe
-        out[ln, 2] = su / T
-        out[ln, 3] = mdpe
-        out[ln, 4] = mdape
-        out[ln, 5] = _median_inplace(pe)
-        out[ln, 6] = (sat - sa / m * st) / s2
-        out[ln, 7] = 100.0 * band / m
+    sa = 0.0
+    sat = 0.0
+    band = 0
+    for j in range(m):
+        v = (y[k0 + j] - ysp[k0 + j]) * 100.0 / ysp[k0 + j]
+        pe[j] = v
+        a = abs(v)
+        ape[j] = a
+        sa += a
+        sat += a * thc[j]
+        if a <= 10.0:
+            band += 1
+    su = 0.0
+    for k in range(T):
+        su += u[k]
+    mdape = _median_inplace(ape)
+    mdpe = _median_inplace(pe)
+    for j in range(m):
+        pe[j] = abs(pe[j] - mdpe)
+    out[ln, 0] = mdape
+    out[ln, 1] = mdpe
+    out[ln, 2] = su / T
+    out[ln, 3] = mdpe
+    out[ln, 4] = mdape
+    out[ln, 5] = _median_inplace(pe)
+    out[ln, 6] = (sat - sa / m * st) / s2
+    out[ln, 7] = 100.0 * band / m
+
+
+@njit(cache=True, nogil=True)
+def metrics_kernel(Y, U, ysp, k0, thc, out):
+    """_metrics_row for every lane of Y, U (n, ticks) into out (n, 8)."""
+    m = Y.shape[1] - k0
+    pe = np.empty(m)
+    ape = np.empty(m)
+    for ln in range(Y.shape[0]):
+        _metrics_row(Y[ln], U[ln], ysp, k0, thc, pe, ape, out, ln)
