@@ -41,7 +41,8 @@ def lockstep(a):
 
 def compute(a):
     """Controller + safety compute per tick (the part the loop spends deciding a rate)."""
-    from claddaemon.app import build_safety, build_session, basis_model
+    from claddaemon.build import basis_model, build_safety, build_session
+    from claddaemon.devices import DeviceSet
     from claddaemon.loop.clock import Clock
     from claddaemon.loop.daemon import ControlLoop
     from adapters.embedded import EmbeddedBed
@@ -49,10 +50,10 @@ def compute(a):
 
     for ctrl_kind in ("pid", "lqg", "ilqg"):
         cfg = cfg_for(ctrl_kind, "max", 600.0)
-        patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
-        sup, val = build_safety(cfg, timing, u_max, basis_model(cfg, scenario))
-        eb = EmbeddedBed(SimBed(patient, scenario, timing, 0))
-        loop_ = ControlLoop(plan, ctrl, eb.monitor, eb.pump, u_max, Clock(float("inf")), sup, val, eb.clock)
+        s = build_session(cfg)
+        sup, val = build_safety(cfg, s.timing, s.u_max, basis_model(cfg, s.scenario))
+        eb = EmbeddedBed(SimBed(s.patient, s.scenario, s.timing, 0))
+        loop_ = ControlLoop(s, DeviceSet(eb.monitor, eb.pump, eb.clock), sup, val, Clock(float("inf")))
         res = asyncio.run(loop_.run())
         c = np.array(res.control_s) * 1e6
         print(f"{ctrl_kind}: controller+safety per tick median={np.median(c):.1f} us p99={np.percentile(c, 99):.1f} us "
@@ -60,7 +61,10 @@ def compute(a):
 
 
 def paced(a):
-    from claddaemon.app import basis_model, build_safety, build_session
+    import dataclasses
+
+    from claddaemon.build import basis_model, build_safety, build_session
+    from claddaemon.devices import DeviceSet
     from claddaemon.loop.clock import Clock
     from claddaemon.loop.daemon import ControlLoop
     from adapters.embedded import EmbeddedBed
@@ -68,15 +72,17 @@ def paced(a):
 
     # a 100-ms period: T_u = 0.1 s of wall time at speed 1 (scenario scaled to the run length)
     cfg = cfg_for("ilqg", "1", max(a.minutes, 6.0), Tu_s=0.1)
-    patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
-    scenario = scenario.replace(induction_min=0.05)
+    s = build_session(cfg)
+    patient, timing, u_max = s.patient, s.timing, s.u_max
+    scenario = s.scenario.replace(induction_min=0.05)
     from claddaemon.session import SessionPlan
 
     plan = SessionPlan(scenario, timing)
     plan.n_ticks = int(a.minutes * 600)
     eb = EmbeddedBed(SimBed(patient, scenario, timing, 0))
     sup, val = build_safety(cfg, timing, u_max, basis_model(cfg, scenario))
-    loop_ = ControlLoop(plan, ctrl, eb.monitor, eb.pump, u_max, Clock(1.0), sup, val, eb.clock)
+    s = dataclasses.replace(s, scenario=scenario, plan=plan)
+    loop_ = ControlLoop(s, DeviceSet(eb.monitor, eb.pump, eb.clock), sup, val, Clock(1.0))
     t0 = time.monotonic()
     res = asyncio.run(loop_.run())
     el = time.monotonic() - t0

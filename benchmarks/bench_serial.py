@@ -72,7 +72,7 @@ def serial_exact(cfg: Config, tmp: Path) -> dict:
     import numpy as np
 
     from claddaemon import serial_transport
-    from claddaemon.app import build_session
+    from claddaemon.build import build_session
     from claddaemon.record import SessionRecord
     from claddaemon.study.metrics import session_metrics
 
@@ -90,7 +90,7 @@ def serial_exact(cfg: Config, tmp: Path) -> dict:
         s = run(cfg)
     finally:
         serial_transport.sim_bed_hooks.remove(hook)
-    plan = build_session(cfg)[3]
+    plan = build_session(cfg).plan
     with SessionRecord(path, readonly=True) as rec:
         ta = rec.tick_arrays(rec.sessions()[-1].id)
     exact = dict(beds[0].exact)

@@ -522,10 +522,11 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     Tu, Ty = timing.Tu, timing.Ty
     tu_ms = round(cfg.session.Tu_s * 1000)
     sc = SafetyConfig.from_dict({"marker_period_min": Ty, "on_exit": cfg.pump.on_exit, **cfg.safety})
-    from claddaemon.app import build_session
+    from claddaemon.build import build_session
 
-    _, scenario_, _, _, _, _, u_max = build_session(cfg)
-    cfg_induction = scenario_.induction_frac
+    session = build_session(cfg)
+    u_max = session.u_max
+    cfg_induction = session.scenario.induction_frac
     n_expected = int(round(cfg.session.duration_min * 60000 / tu_ms))
     transport = cfg.transport.kind
     stats["ticks"] = len(ticks)
@@ -1118,7 +1119,7 @@ def serve_bed(config: str, bed: str, listen: str) -> int:
     import logging
 
     from adapters.zenoh_transport import server_config
-    from claddaemon.app import build_session
+    from claddaemon.build import build_session
     from claddaemon.config import load_config
     from sim_devices.bed import SimBed
     from sim_devices.zenoh_server import serve
@@ -1126,8 +1127,8 @@ def serve_bed(config: str, bed: str, listen: str) -> int:
     logging.basicConfig(level=logging.WARNING)
     cfg = load_config(config)
     cfg.set("session", "bed", bed)
-    patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
-    b = SimBed(patient, scenario, timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
+    s = build_session(cfg)
+    b = SimBed(s.patient, s.scenario, s.timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
     for f in cfg.sim.faults:
         b.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))
     stop = threading.Event()

@@ -1,4 +1,9 @@
-"""Assemble and run one session from a Config: devices, controller, loop, record, telemetry."""
+"""Assemble and run one session from a Config: devices, controller, loop, record, telemetry.
+
+This is the assembly: the one module that knows the concrete devices (simulated
+bed, embedded/zenoh/serial transports).  The parts it puts together come from
+claddaemon.build (a Config resolved into a Session), the loop and the sinks.
+"""
 
 from __future__ import annotations
 
@@ -12,58 +17,19 @@ import sys
 import time
 from pathlib import Path
 
-from claddaemon.devices import DeviceError
+from claddaemon.devices import DeviceError, DeviceSet
 
-from .cohort import find_patient, load_cohort
+from .build import Session, basis_model, build_safety, build_session, config_from_dict, restored_supervisor
 from .config import Config, ConfigError
-from .control.design import DEFAULT_DESIGNS, ControllerDesign, DesignBasis, build_controllers
 from .loop.clock import Clock, parse_speed
 from .loop.daemon import ControlLoop
-from .model import NOMINAL
-from .scenario import PAPER, load_scenario
-from .session import SessionPlan, Timing
+from .sinks import RecordSink, StatusLine, TelemetrySink
 from .study.metrics import METRICS
 
 log = logging.getLogger("claddaemon")
 
 # documented in cli.EXIT_CODES; deploy/claddaemon@.service restarts only what resumes (1, 3, a signal)
 EXIT_OK, EXIT_CONFIG, EXIT_DEVICE, EXIT_INTERRUPTED, EXIT_OVERRUN, EXIT_SUMMARY = 0, 2, 3, 4, 5, 6
-
-
-def design_from_config(cfg: Config) -> ControllerDesign:
-    kind = cfg.session.controller
-    d = DEFAULT_DESIGNS[kind]
-    rho = cfg.controller.rho or d.rho
-    KI = cfg.controller.KI or d.KI
-    try:
-        return ControllerDesign(kind, rho if kind != "pid" else None, KI if kind == "ilqg" else 0.0)
-    except ValueError as e:
-        raise ConfigError(f"[controller]: {e}") from None
-
-
-def build_session(cfg: Config):
-    """Resolve patient, scenario, timing, plan and controller; raise ConfigError on bad input."""
-    s = cfg.session
-    try:
-        cohort = load_cohort(s.cohort or None) if (s.cohort or s.patient != "nominal") else []
-        patient = find_patient(s.patient, cohort) if s.patient != "nominal" else NOMINAL
-        scenario = load_scenario(s.scenario) if s.scenario else PAPER
-        scenario = scenario.replace(duration_min=s.duration_min) if s.duration_min != scenario.duration_min else scenario
-        timing = Timing(s.Tu_s, s.Ty_s or None, s.V)
-        plan = SessionPlan(scenario, timing)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    design = design_from_config(cfg)
-    basis = DesignBasis(q_reading=cfg.controller.q_reading, noise_model=scenario.noise_model,
-                        kf_input=cfg.controller.kf_input)
-    u_max = s.u_max_mg_kg_min * patient.weight
-    est = cfg.controller.estimator
-    [(ctrl, _)] = build_controllers([design], timing.Tu, timing.Ty, s.V, [u_max], basis,
-                                    "filterpy" if (est == "filterpy" and design.kind != "pid") else "steady")
-    return patient, scenario, timing, plan, design, ctrl, u_max
-
-
-current_loop: list = []  # the running ControlLoop(s)
 
 
 class DeviceEvents:
@@ -84,61 +50,6 @@ class DeviceEvents:
         self.loop.event(t, level, kind, message, data)
 
 
-def basis_model(cfg: Config, scenario):
-    return DesignBasis(q_reading=cfg.controller.q_reading, noise_model=scenario.noise_model,
-                       kf_input=cfg.controller.kf_input).model
-
-
-def build_safety(cfg: Config, timing, u_max: float, model):
-    """The supervisor and marker validator from [safety] (claddaemon.safety.SafetyConfig fields)."""
-    from .safety import MarkerValidator, SafetyConfig, SafetySupervisor
-
-    d = {"marker_period_min": timing.Ty, "on_exit": cfg.pump.on_exit, **cfg.safety}
-    try:
-        sc = SafetyConfig.from_dict(d)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"[safety]: {e}") from None
-    return SafetySupervisor(sc, u_max, lambda y: float(model.u_for_y(y))), MarkerValidator(sc)
-
-
-STATUS_HEADER = ("# status every {every} tick(s): t = session time; y = marker (0-1; n/a = no valid sample); "
-                 "sp = set point; u_c = the controller's requested rate; u = the rate the pump was commanded "
-                 "after the safety supervisor (mg/min); mode = supervisor mode; ALARMS = active alarm kinds")
-
-
-class StatusLine:
-    """Compact per-tick status line on stdout, after a header saying what its columns are."""
-
-    def __init__(self, every: int, stream=sys.stdout):
-        self.every = max(1, every)
-        self.stream = stream
-        self._header = False
-
-    def __call__(self, k, t, y, y_sp, u_c, u, mode, alarms=()):
-        alarms = tuple(alarms)
-        changed = alarms != getattr(self, "_last_alarms", ())
-        self._last_alarms = alarms
-        if k % self.every and not changed:
-            return
-        if not self._header:
-            self.stream.write(STATUS_HEADER.format(every=self.every) + "\n")
-            self._header = True
-        ys = f"{y:6.3f}" if math.isfinite(y) else "   n/a"
-        ucs = f"{u_c:7.2f}" if math.isfinite(u_c) else "    n/a"
-        al = f"  ALARMS: {', '.join(alarms)}" if alarms else ""
-        self.stream.write(f"t={t:7.2f} min  y={ys} sp={y_sp:5.3f}  u_c={ucs}  u={u:6.2f} mg/min  {mode:<9}{al}\n")
-        self.stream.flush()
-
-
-def config_from_dict(d: dict) -> Config:
-    """A Config from Config.to_dict() output (e.g. the one stored in a session record)."""
-    cfg = Config()
-    for section, table in d.items():
-        for key, value in (table or {}).items():
-            cfg.set(section, key, value, where="recorded config")
-    return cfg
-
-
 async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
                       new_session: bool = False) -> tuple[int, dict]:
     """Run one session; returns (exit code, summary dict).
@@ -154,111 +65,33 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
     """
     from .preflight import check_outputs, check_pace
 
-    record = None
-    resume = None
     check_outputs(cfg)
-    stack = contextlib.AsyncExitStack()
-    async with stack:
-        if cfg.output.record:
-            from .record import RecordError, SessionRecord
-
-            speed0 = parse_speed(cfg.session.speed)
-            try:
-                record = SessionRecord(cfg.output.record, synchronous="NORMAL" if math.isinf(speed0) else "FULL")
-            except RecordError as e:
-                raise ConfigError(str(e)) from None
-            stack.callback(record.close)
-            resume = _session_to_resume(record, new_session)
-            if resume is not None:
-                out = cfg.output
-                asked = cfg.to_dict()
-                cfg = config_from_dict(resume.config)
-                cfg.output = out
-                overridden = resume_overrides(asked, cfg.to_dict())
-        patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
+    async with contextlib.AsyncExitStack() as stack:
+        record, resume, cfg, overridden = _open_record(cfg, stack, new_session)
+        s = build_session(cfg)
         speed = parse_speed(cfg.session.speed)
-        check_pace(cfg, speed, timing.Tu_s)
+        check_pace(cfg, speed, s.timing.Tu_s)
         clock = Clock(speed)
-        telemetry = None
-        summary: dict = {}
-        code = EXIT_OK
         device_events = DeviceEvents(clock)
-        monitor, pump, sim_clock, bed = await open_devices(cfg, stack, sim, patient, scenario, timing, clock,
-                                                           device_events)
-        model = basis_model(cfg, scenario)
-        sup, validator = build_safety(cfg, timing, u_max, model)
-        history = None
-        if resume is not None:
-            history = record.tick_arrays(resume.id)
-            sup = _restored_supervisor(cfg, timing, u_max, model, resume, history)
-            if bed is not None and cfg.transport.kind == "embedded":
-                _replay(bed, history)
-        if cfg.output.rerun != "off":
-            from .telemetry import Telemetry
-
-            try:
-                if cfg.output.rerun == "save":  # private before the recorder writes into it
-                    import os
-
-                    os.close(os.open(cfg.output.rerun_target, os.O_WRONLY | os.O_CREAT, 0o600))
-                    os.chmod(cfg.output.rerun_target, 0o600)
-                telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
-            except (OSError, ValueError, RuntimeError) as e:
-                raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
-                                  f"{cfg.output.rerun_target!r} (--rerun): {e}") from None
-            stack.callback(telemetry.close)
+        devices = await open_devices(cfg, stack, sim, s, clock, device_events)
+        sup, validator, history = _safety(cfg, s, record, resume, devices)
+        sinks = _sinks(cfg, stack, record, quiet, clock)
         if resume is None and record is not None:
-            record.start_session(cfg.to_dict(), design.label, patient.id, cfg.session.seed)
-        every = cfg.output.status_every or (120 if math.isinf(speed) else 1)
-        status = None if quiet else StatusLine(every)
-        loop_ = ControlLoop(plan, ctrl, monitor, pump, u_max, clock, sup, validator, sim_clock, record=record,
-                            telemetry=telemetry, status=status, commands=cfg.sim.commands)
+            record.start_session(cfg.to_dict(), s.design.label, s.patient.id, cfg.session.seed)
+        loop_ = ControlLoop(s, devices, sup, validator, clock, sinks, commands=cfg.sim.commands)
         device_events.loop = loop_
-        start_k = 0
-        if resume is not None:
-            loop_._wall_last = float(resume.last_tick["wall_s"])
-            start_k = loop_.restore(resume.last_tick, history)
-            loop_.event(resume.last_tick["t_min"], "WARN", "resumed",
-                        f"session {resume.id} resumed at tick {start_k} (mode {sup.mode}, dose so far "
-                        f"{sup.dose_total:.1f} mg, rate {loop_.u_applied:.3f} mg/min)")
-            if overridden:
-                msg = (f"session {resume.id} resumes with its recorded configuration; ignored from this "
-                       f"command line / --config: {'; '.join(overridden)}")
-                print(f"claddaemon: {msg}", file=sys.stderr)
-                loop_.event(resume.last_tick["t_min"], "WARN", "resume_overrides", msg, {"ignored": overridden})
+        start_k = _resume_loop(loop_, resume, history, overridden) if resume is not None else 0
         if cfg.transport.ctl_listen:  # operator commands (claddaemon ctl) over zenoh
             from .ctl_server import open_ctl_server
 
             await open_ctl_server(cfg, stack, loop_)
-        current_loop.append(loop_)
-        aloop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                aloop.add_signal_handler(sig, loop_.request_stop, signal.Signals(sig).name)
-        try:
-            res = await loop_.run(start_k)
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
-                    aloop.remove_signal_handler(sig)
-            await loop_.shutdown()
-            current_loop.remove(loop_)
+        res = await _run_loop(loop_, start_k)
+        code = EXIT_OK
         if res.stopped_by != "completed":
             code = EXIT_INTERRUPTED
         elif res.overruns:
             code = EXIT_OVERRUN  # ran to its end, but without every tick: the speed was not held
-        m = {k: (v if math.isfinite(v) else None) for k, v in res.metrics().items()}  # JSON null, not NaN
-        summary = {
-            "controller": design.kind, "design": design.label, "patient": patient.id, "seed": cfg.session.seed,
-            "ticks": res.ticks, "overruns": res.overruns, "sim_minutes": res.k_end * timing.Tu,
-            "wall_s": res.wall_s, **{k: m[k] for k in METRICS},
-            "alarms": res.alarms, "stopped_by": res.stopped_by, "Tu_s": timing.Tu_s, "V": timing.V,
-            "speed": cfg.session.speed, "transport": cfg.transport.kind, "resumed": resume is not None,
-            "dose_mg": sup.dose_total, "delivered_mg": _delivered_mg(loop_, cfg),
-            "achieved_speed": res.ticks_run * timing.Tu_s / res.wall_s if res.wall_s > 0 else None,
-        }
-        if m["inacc"] is None:
-            summary["metrics_note"] = _no_metrics_reason(res, plan)
+        summary = _summary(cfg, s, res, loop_, resumed=resume is not None)
         if record is not None:
             record.end_session(summary, status="completed" if res.stopped_by == "completed" else "aborted")
     if cfg.output.summary_json:
@@ -270,6 +103,118 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
                   f"{' ' + repr(cfg.output.record) if cfg.output.record else ' (none: no --record)'}", file=sys.stderr)
             code = EXIT_SUMMARY
     return code, summary
+
+
+def _open_record(cfg: Config, stack: contextlib.AsyncExitStack, new_session: bool):
+    """(record or None, the interrupted session to resume or None, the config to run, the settings
+    asked for that the resumed session's recorded configuration overrides).
+
+    A resumed session runs with its recorded configuration (and this run's [output])."""
+    if not cfg.output.record:
+        return None, None, cfg, []
+    from .record import RecordError, SessionRecord
+
+    speed = parse_speed(cfg.session.speed)
+    try:
+        record = SessionRecord(cfg.output.record, synchronous="NORMAL" if math.isinf(speed) else "FULL")
+    except RecordError as e:
+        raise ConfigError(str(e)) from None
+    stack.callback(record.close)
+    resume = _session_to_resume(record, new_session)
+    overridden: list[str] = []
+    if resume is not None:
+        out = cfg.output
+        asked = cfg.to_dict()
+        cfg = config_from_dict(resume.config)
+        cfg.output = out
+        overridden = resume_overrides(asked, cfg.to_dict())
+    return record, resume, cfg, overridden
+
+
+def _safety(cfg: Config, s: Session, record, resume, devices: DeviceSet):
+    """(supervisor, marker validator, recorded tick history or None); for a resumed session the
+    supervisor (and an in-process bed) is rebuilt from the record."""
+    model = basis_model(cfg, s.scenario)
+    sup, validator = build_safety(cfg, s.timing, s.u_max, model)
+    if resume is None:
+        return sup, validator, None
+    history = record.tick_arrays(resume.id)
+    sup = restored_supervisor(cfg, s.timing, s.u_max, model, resume, history)
+    if devices.bed is not None and cfg.transport.kind == "embedded":
+        _replay(devices.bed, history)
+    return sup, validator, history
+
+
+def _sinks(cfg: Config, stack: contextlib.AsyncExitStack, record, quiet: bool, clock: Clock) -> list:
+    """The tick sinks of [output]: the record, rerun telemetry, the status line (not with quiet)."""
+    sinks = [RecordSink(record)] if record is not None else []
+    if cfg.output.rerun != "off":
+        from .telemetry import Telemetry
+
+        try:
+            if cfg.output.rerun == "save":  # private before the recorder writes into it
+                import os
+
+                os.close(os.open(cfg.output.rerun_target, os.O_WRONLY | os.O_CREAT, 0o600))
+                os.chmod(cfg.output.rerun_target, 0o600)
+            telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
+        except (OSError, ValueError, RuntimeError) as e:
+            raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
+                              f"{cfg.output.rerun_target!r} (--rerun): {e}") from None
+        stack.callback(telemetry.close)
+        sinks.append(TelemetrySink(telemetry))
+    if not quiet:
+        sinks.append(StatusLine(cfg.output.status_every or (120 if math.isinf(clock.speed) else 1)))
+    return sinks
+
+
+def _resume_loop(loop_: ControlLoop, resume, history, overridden: list[str]) -> int:
+    """Continue the recorded session in loop_ (saying which asked-for settings it ignores);
+    returns the tick to start at."""
+    loop_._wall_last = float(resume.last_tick["wall_s"])
+    start_k = loop_.restore(resume.last_tick, history)
+    sup = loop_.sup
+    loop_.event(resume.last_tick["t_min"], "WARN", "resumed",
+                f"session {resume.id} resumed at tick {start_k} (mode {sup.mode}, dose so far "
+                f"{sup.dose_total:.1f} mg, rate {loop_.u_applied:.3f} mg/min)")
+    if overridden:
+        msg = (f"session {resume.id} resumes with its recorded configuration; ignored from this "
+               f"command line / --config: {'; '.join(overridden)}")
+        print(f"claddaemon: {msg}", file=sys.stderr)
+        loop_.event(resume.last_tick["t_min"], "WARN", "resume_overrides", msg, {"ignored": overridden})
+    return start_k
+
+
+async def _run_loop(loop_: ControlLoop, start_k: int):
+    """Run the loop with SIGINT/SIGTERM asking it to stop; the pump is left in its exit state."""
+    aloop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            aloop.add_signal_handler(sig, loop_.request_stop, signal.Signals(sig).name)
+    try:
+        return await loop_.run(start_k)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                aloop.remove_signal_handler(sig)
+        await loop_.shutdown()
+
+
+def _summary(cfg: Config, s: Session, res, loop_: ControlLoop, resumed: bool) -> dict:
+    """The session summary (the record's end, --summary-json, the CLI's last line)."""
+    m = {k: (v if math.isfinite(v) else None) for k, v in res.metrics().items()}  # JSON null, not NaN
+    summary = {
+        "controller": s.design.kind, "design": s.design.label, "patient": s.patient.id, "seed": cfg.session.seed,
+        "ticks": res.ticks, "overruns": res.overruns, "sim_minutes": res.k_end * s.timing.Tu,
+        "wall_s": res.wall_s, **{k: m[k] for k in METRICS},
+        "alarms": res.alarms, "stopped_by": res.stopped_by, "Tu_s": s.timing.Tu_s, "V": s.timing.V,
+        "speed": cfg.session.speed, "transport": cfg.transport.kind, "resumed": resumed,
+        "dose_mg": loop_.sup.dose_total, "delivered_mg": _delivered_mg(loop_, cfg),
+        "achieved_speed": res.ticks_run * s.timing.Tu_s / res.wall_s if res.wall_s > 0 else None,
+    }
+    if m["inacc"] is None:
+        summary["metrics_note"] = _no_metrics_reason(res, s.plan)
+    return summary
 
 
 def resume_overrides(asked: dict, recorded: dict) -> list[str]:
@@ -309,6 +254,8 @@ def summary_line(summary: dict) -> str:
                 f"u_avg {summary['uavg']:.3f} mg/min")
     return (head + perf + f", dose {summary['dose_mg']:.1f} mg, overruns {summary['overruns']}, "
             f"alarms {len(summary['alarms'])}, stopped by {summary['stopped_by']}")
+
+
 def write_private(path: str | Path, text: str) -> None:
     """Write a file atomically (temporary file + rename), readable by its owner only (0600)."""
     import os
@@ -358,37 +305,6 @@ def _delivered_mg(loop_, cfg) -> float | None:
     return st.volume_ml * cfg.pump.concentration_mg_ml
 
 
-def _restored_supervisor(cfg, timing, u_max, model, info, history):
-    """The supervisor of an interrupted session; the rolling-hour dose ring is rebuilt from the ticks
-    as the supervisor accounted them: tick i's read-back rate u_i over [t_i, t_{i+1}) (its window of
-    T_u, then any time no tick covered), the last tick's decided rate over its T_u."""
-    from .safety import SafetySupervisor
-    from .safety.supervisor import dose_pieces
-
-    state = dict(info.last_tick["extra"]["sup"])
-    t_last = float(info.last_tick["t_min"])
-    Tu = timing.Tu
-    t_all = [float(t) for t in history["t_min"]]
-    ring = []
-    for i, (t, u, extra) in enumerate(zip(t_all, history["u"], history["extra"])):
-        if i + 1 < len(t_all):
-            t1 = t_all[i + 1]
-            if t1 <= t_last - 60.0:
-                continue
-            rate = 0.0 if not math.isfinite(float(u)) else float(u)
-            ring.append([t, rate * min(Tu, t1 - t)])
-            if t1 - t > Tu * (1 + 1e-9):
-                ring.extend([list(p) for p in dose_pieces(t + Tu, t1, rate, Tu)])
-        else:  # the last tick: the supervisor's own decided rate (its "rate" in the recorded state)
-            ring.append([t, float(state["rate"]) * Tu])
-    state["dose_ring"] = [e for e in ring if e[0] > t_last - 60.0]
-    sc = build_safety(cfg, timing, u_max, model)[0].config
-    try:
-        return SafetySupervisor.from_state(sc, u_max, lambda y: float(model.u_for_y(y)), state)
-    except ValueError as e:
-        raise ConfigError(f"session {info.id}: {e}") from None
-
-
 def _replay(bed, history) -> None:
     """Bring an in-process simulated patient to the recorded state: the recorded rates, tick by tick."""
     for t, u in zip(history["t_min"], history["u"]):
@@ -397,9 +313,9 @@ def _replay(bed, history) -> None:
         bed.running = bed.rate > 0
 
 
-async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool, patient, scenario, timing,
-                       clock: Clock | None = None, events=None):
-    """(monitor, pump, sim_clock, bed) for the configured transport; sim_clock and bed None for real devices."""
+async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool, session: Session,
+                       clock: Clock | None = None, events=None) -> DeviceSet:
+    """The devices of the configured transport; with sim, on a simulated bed (DeviceSet.bed)."""
     kind = cfg.transport.kind
     bed = None
     if sim:
@@ -410,7 +326,8 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
                 print(f"claddaemon: --sim: [transport] {key} = {getattr(cfg.transport, key)!r} is not used "
                       "(the devices are simulated)", file=sys.stderr)
 
-        bed = SimBed(patient, scenario, timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
+        bed = SimBed(session.patient, session.scenario, session.timing, cfg.session.seed,
+                     cfg.pump.concentration_mg_ml)
         for f in cfg.sim.faults:
             bed.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))
     if kind == "embedded":
@@ -419,16 +336,15 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
         from adapters.embedded import EmbeddedBed
 
         eb = EmbeddedBed(bed)
-        return eb.monitor, eb.pump, eb.clock, bed
+        return DeviceSet(eb.monitor, eb.pump, eb.clock, bed)
     if kind == "zenoh":
         from .transports import open_zenoh
 
-        return (*await open_zenoh(cfg, stack, bed), bed)
+        return DeviceSet(*await open_zenoh(cfg, stack, bed), bed)
     if kind == "serial":
         from .transports import open_serial
 
-        return (*await open_serial(cfg, stack, bed, clock=clock, events=events,
-                                   u_max=cfg.session.u_max_mg_kg_min * patient.weight), bed)
+        return DeviceSet(*await open_serial(cfg, stack, bed, clock=clock, events=events, u_max=session.u_max), bed)
     raise ConfigError(f"[transport] kind {kind!r}")
 
 

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from claddaemon.app import build_session
+    from claddaemon.build import build_session
     from claddaemon.config import ConfigError, load_config
 
     try:
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         for key, v in (("patient", a.patient), ("cohort", a.cohort), ("seed", a.seed), ("bed", a.bed)):
             if v is not None:
                 cfg.set("session", key, v)
-        patient, scenario, timing, plan, design, ctrl, u_max = build_session(cfg)
+        session = build_session(cfg)
     except ConfigError as e:
         print(f"claddaemon-sim: configuration error: {e}", file=sys.stderr)
         return 2
@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     from sim_devices.bed import SimBed
     from sim_devices.zenoh_server import serve
 
-    bed = SimBed(patient, scenario, timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
+    patient = session.patient
+    bed = SimBed(patient, session.scenario, session.timing, cfg.session.seed, cfg.pump.concentration_mg_ml)
     for f in cfg.sim.faults:  # [sim] faults of the config, as in an embedded session
         bed.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))
     stop = threading.Event()
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
         print(f"claddaemon-sim: {e}", file=sys.stderr)
         return 2
     try:
-        serve(bed, cfg.session.bed, zcfg, stop=stop, max_rate=u_max,
+        serve(bed, cfg.session.bed, zcfg, stop=stop, max_rate=session.u_max,
               ready=lambda s: print(f"claddaemon-sim: bed {cfg.session.bed!r} patient {patient.id} seed "
                                     f"{cfg.session.seed} on {', '.join(listen)}", flush=True))
     except zenoh.ZError as e:

@@ -111,3 +111,49 @@ def test_overruns_skip_ticks_but_never_the_start_of_the_session():
     assert s["overruns"] > 0 and 0 < s["ticks"] < 360
     # the session still started (induction at the first tick): drug was given and accounted
     assert s["dose_mg"] > 0 and s["delivered_mg"] == pytest.approx(s["dose_mg"], rel=0.005)
+
+
+def test_loop_hands_one_tick_record_per_tick_to_every_sink():
+    """The typed tick: a Session and a DeviceSet build the loop; each sink gets every TickRecord and LoopEvent."""
+    import asyncio
+    import math
+
+    from adapters.embedded import EmbeddedBed
+    from claddaemon.build import basis_model, build_safety, build_session
+    from claddaemon.devices import DeviceSet
+    from claddaemon.loop.clock import Clock
+    from claddaemon.loop.daemon import ControlLoop
+    from claddaemon.loop.tick import TickSink
+    from sim_devices.bed import SimBed
+
+    class Collect(TickSink):
+        def __init__(self):
+            self.ticks, self.events = [], []
+
+        def tick(self, rec):
+            self.ticks.append(rec)
+
+        def event(self, ev):
+            self.events.append(ev)
+
+    cfg = _cfg("lqg", duration=20.0)
+    s = build_session(cfg)
+    sup, val = build_safety(cfg, s.timing, s.u_max, basis_model(cfg, s.scenario))
+    eb = EmbeddedBed(SimBed(s.patient, s.scenario, s.timing, 0))
+    a, b = Collect(), Collect()
+    loop_ = ControlLoop(s, DeviceSet(eb.monitor, eb.pump, eb.clock), sup, val, Clock(math.inf), [a, b])
+
+    async def run():
+        res = await loop_.run()
+        await loop_.shutdown()
+        return res
+
+    res = asyncio.run(run())
+    assert res.ticks == 240 and [r.k for r in a.ticks] == list(range(240))
+    assert a.ticks == b.ticks and a.events == b.events
+    assert [r.u for r in a.ticks] == res.u and [r.mode for r in a.ticks][-1] == "auto"
+    assert all(r.state is None for r in a.ticks)  # no sink asked for the resume state
+    assert any(r.controller_in_loop for r in a.ticks) and not a.ticks[0].controller_in_loop
+    modes = [e.message for e in a.events if e.kind == "mode"]
+    assert modes[0].startswith("stopped -> induction") and any(m.startswith("induction -> ") for m in modes)
+    assert [e.kind for e in a.events][-1] == "pump_stopped"

@@ -435,7 +435,8 @@ def test_in_process_zenoh_bed_listens_on_a_private_socket_and_no_tcp_port(tmp_pa
 
     cfg = load_config()
     cfg.set("security", "runtime_dir", str(tmp_path / "rt"))
-    patient, scenario, timing, *_ = build_session(cfg)
+    s_ = build_session(cfg)
+    patient, scenario, timing = s_.patient, s_.scenario, s_.timing
 
     def tcp_listeners():
         return {c.laddr for c in psutil.Process().net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}

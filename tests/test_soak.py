@@ -343,7 +343,7 @@ def test_controller_fault_falls_back_locked_until_operator_auto(tmp_path, monkey
 
     def patched(cfg):
         out = build(cfg)
-        ctrl = out[5]
+        ctrl = out.controller
         orig = ctrl.update
 
         def update(y, y_sp, fresh=True):

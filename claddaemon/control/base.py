@@ -47,6 +47,10 @@ class Controller(abc.ABC):
     def propagate(self, u: np.ndarray, dt: float, integrate=True) -> None:
         """Advance internal states over dt (min) with the applied rate u held."""
 
+    def prepare(self, dt: float) -> None:
+        """Precompute what propagate() needs for steps of dt (min), e.g. a discretisation,
+        so that the first tick does not pay for it; changes no state."""
+
     def engage(self, mask=None) -> None:
         """Close the loop (paper: at the end of induction): integrators start from zero."""
         m = slice(None) if mask is None else mask

@@ -56,9 +56,16 @@ class SteadyStateKF:
         """Time update over dt (min) with the applied rate u (mg/min) held."""
         d = self._disc.get(dt)
         if d is None:
+            d = self.prepare(dt)
+        self.xt = d[0] @ self.xt + d[1] * u
+
+    def prepare(self, dt: float):
+        """The discretisation (Ad, Bd) for steps of dt (min), computed once."""
+        d = self._disc.get(dt)
+        if d is None:
             ad, bd = zoh_cached(self.model.A, self.model.B, dt)
             d = self._disc[dt] = (np.ascontiguousarray(ad), np.ascontiguousarray(bd[:, None]))
-        self.xt = d[0] @ self.xt + d[1] * u
+        return d
 
 
 class FilterpyKF:
@@ -97,6 +104,12 @@ class FilterpyKF:
 
     def update(self, z) -> None:
         self.kf.update(np.array([[float(np.asarray(z).reshape(-1)[0])]]))
+
+    def prepare(self, dt: float) -> None:
+        """Compute the discretisation and the process noise for steps of dt (min) once."""
+        zoh_cached(self.model.A, self.model.B, dt)
+        if dt not in self._q:
+            self._q[dt] = process_noise_discrete(self.model.A, self.W, dt)
 
     def predict(self, u, dt: float) -> None:
         ad, bd = zoh_cached(self.model.A, self.model.B, dt)

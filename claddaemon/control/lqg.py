@@ -138,6 +138,9 @@ class LQGController(Controller):
         self._integrate(dt, integrate)
         self.est.predict(u_kf, dt)
 
+    def prepare(self, dt: float) -> None:
+        self.est.prepare(dt)
+
     def telemetry(self) -> dict:
         d = super().telemetry()
         d["xhat"] = [float(v) for v in self.est.x[0]]

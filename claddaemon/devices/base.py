@@ -16,7 +16,7 @@ SCHEMA_VERSION = 1
 
 __all__ = [
     "SCHEMA_VERSION", "DeviceError", "DeviceTimeout", "DeviceDisconnected", "PumpAlarm",
-    "MarkerSample", "PumpStatus", "MarkerSource", "Pump", "SimClock",
+    "MarkerSample", "PumpStatus", "MarkerSource", "Pump", "SimClock", "DeviceSet",
 ]
 
 
@@ -144,3 +144,15 @@ class SimClock(abc.ABC):
         Returns the sequence number of the last monitor sample published up to
         and including t (-1 if none), so the caller can wait for it.
         """
+
+
+@dataclasses.dataclass
+class DeviceSet:
+    """The devices of one bed as the loop sees them: a marker source, a pump and,
+    for a simulated bed, the handle that moves its time (clock) and the
+    simulated patient itself (bed, for replay on resume); both None for real devices."""
+
+    monitor: MarkerSource
+    pump: Pump
+    clock: SimClock | None = None
+    bed: object | None = None

@@ -7,7 +7,7 @@ Each tick k (deadline t_k = k T_u on the session clock):
   4. check the device links (an uncommanded pump rate, a duplicated device: alarm and stop;
      refused traffic recorded, rate-limited), let the safety layer decide the rate; command
      the pump, read it back;
-  5. record the tick (SQLite) and log telemetry (rerun).
+  5. hand the tick, as one TickRecord, to the sinks (record, telemetry, status line).
 An overrun (a deadline passed while the previous tick ran) skips to the next
 deadline; it is counted and logged, never caught up in a burst.
 """
@@ -24,14 +24,16 @@ import time
 
 import numpy as np
 
-from claddaemon.devices import DeviceError, MarkerSource, Pump, PumpAlarm, PumpStatus, SimClock
+from claddaemon.devices import DeviceError, DeviceSet, PumpAlarm, PumpStatus
 
-from ..control.base import Controller
+from ..build import Session
 from ..safety.alarms import AlarmKind
 from ..safety.events import SupervisorEvent
-from ..session import SessionPlan
+from ..safety.marker import MarkerValidator
+from ..safety.supervisor import Decision, SafetySupervisor
 from ..study.metrics import METRICS, session_metrics
 from .clock import Clock
+from .tick import LoopEvent, TickRecord, TickSink
 
 log = logging.getLogger("claddaemon.loop")
 
@@ -65,33 +67,46 @@ class LoopResult:
                                np.array(self.u), w)
 
 
+@dataclasses.dataclass(frozen=True)
+class LoopOptions:
+    """sample_wait_s: wall s to wait for a simulated bed's sample; rate_tolerance: relative
+    read-back tolerance of the pump rate; blowup_factor: |u_c| above this x u_max is a
+    numerical blow-up (a controller fault)."""
+
+    sample_wait_s: float = 2.0
+    rate_tolerance: float = 1e-3
+    blowup_factor: float = 1000.0
+
+
 class ControlLoop:
-    """One bed: marker source -> controller -> safety supervisor -> pump.
+    """One bed: marker source -> controller -> safety supervisor -> pump -> sinks.
+
+    session: the resolved parts (plan, controller, u_max; claddaemon.build.Session);
+    devices: monitor, pump and a simulated bed's clock (claddaemon.devices.DeviceSet).
 
     The supervisor (claddaemon.safety) decides every commanded rate; the
     session plan's induction and set-point schedule reach it as operator
     commands, exactly like commands from `claddaemon ctl`.
     """
 
-    def __init__(self, plan: SessionPlan, controller: Controller, monitor: MarkerSource, pump: Pump,
-                 u_max: float, clock: Clock, supervisor, validator, sim_clock: SimClock | None = None,
-                 record=None, telemetry=None, status=None, sample_wait_s: float = 2.0,
-                 rate_tolerance: float = 1e-3, commands: list | None = None, blowup_factor: float = 1000.0):
-        self.plan = plan
-        self.ctrl = controller
-        self.monitor = monitor
-        self.pump = pump
-        self.u_max = float(u_max)
+    def __init__(self, session: Session, devices: DeviceSet, supervisor: SafetySupervisor,
+                 validator: MarkerValidator, clock: Clock, sinks: list[TickSink] | tuple[TickSink, ...] = (),
+                 commands: list | None = None, options: LoopOptions = LoopOptions()):
+        self.plan = session.plan
+        self.ctrl = session.controller
+        self.u_max = float(session.u_max)
+        self.monitor = devices.monitor
+        self.pump = devices.pump
+        self.sim_clock = devices.clock
         self.clock = clock
-        self.sim_clock = sim_clock
         self.sup = supervisor
         self.validator = validator
-        self.record = record
-        self.telemetry = telemetry
-        self.status = status
-        self.sample_wait_s = sample_wait_s
-        self.rate_tolerance = rate_tolerance
-        self.blowup_factor = blowup_factor  # |u_c| above this x u_max is a numerical blow-up
+        self.sample_wait_s = options.sample_wait_s
+        self.rate_tolerance = options.rate_tolerance
+        self.blowup_factor = options.blowup_factor  # |u_c| above this x u_max is a numerical blow-up
+        self.sinks = list(sinks)
+        self._state_wanted = any(s.wants_state for s in self.sinks)
+        self._msg_sinks = [s for s in self.sinks if type(s).message is not TickSink.message]
         self.result = LoopResult()
         self._stop = asyncio.Event()
         self.mode = "stopped"
@@ -143,10 +158,9 @@ class ControlLoop:
         self.result.events += 1
         lg = {"INFO": log.info, "WARN": log.warning}.get(level, log.error)
         lg("t=%.2f min %s: %s", t, kind, message)
-        if self.record is not None:
-            self.record.event(t, level, kind, message, data)
-        if self.telemetry is not None:
-            self.telemetry.log_event(t, level, kind, message)
+        ev = LoopEvent(t, level, kind, message, data)
+        for sink in self.sinks:
+            sink.event(ev)
         if level.startswith("ALARM"):
             self.result.alarms.append({"t": t, "kind": kind, "message": message, "level": level})
 
@@ -210,6 +224,7 @@ class ControlLoop:
         k_prev = getattr(self, "_k_prev", None) if start_k else None
         # everything allocated so far (modules, models, device links) is permanent: keep it out of
         # the cyclic GC so a full collection cannot stall a tick for milliseconds
+        self.ctrl.prepare(Tu)  # the discretisation for a regular step, before the first deadline
         gc.collect()
         gc.freeze()
         if start_k and not self.clock.lockstep and self._wall_last is not None:
@@ -269,9 +284,9 @@ class ControlLoop:
             y_sp = self.sup.set_point(t_k)
             s = self.monitor.latest()
             verdict = self.validator.check(t_k, s)
-            if self.record is not None and s is not None and verdict.new:
-                self.record.message(t_k, "monitor", "rx", "sample",
-                                    f"seq={s.seq} t={s.t!r} value={s.value!r} quality={s.quality!r} status={s.status}")
+            if self._msg_sinks and s is not None and verdict.new:
+                self._message(t_k, "monitor", "rx", "sample",
+                              f"seq={s.seq} t={s.t!r} value={s.value!r} quality={s.quality!r} status={s.status}")
             u_c = None
             if verdict.valid and verdict.new:
                 try:
@@ -308,8 +323,7 @@ class ControlLoop:
             self.result.compute_s.append(time.perf_counter() - c0)
             self.result.lateness_s.append(late)
             y = s.value if (verdict.valid and s is not None) else math.nan
-            self._log_tick(k, t_k, y, y_sp, u_c if u_c is not None else math.nan, self.u_applied, d.mode,
-                           verdict.valid)
+            self._log_tick(k, t_k, y, y_sp, u_c if u_c is not None else math.nan, d, verdict.valid)
             k_prev = k
             k += 1
             self._ticks_this_run += 1
@@ -393,8 +407,8 @@ class ControlLoop:
 
     async def _command_pump(self, t: float, u: float) -> None:
         """Command u (mg/min); pump_ok for the next tick = acknowledged and read back within tolerance."""
-        if self.record is not None:
-            self.record.message(t, "pump", "tx", "set_rate", f"rate={u!r}")
+        if self._msg_sinks:
+            self._message(t, "pump", "tx", "set_rate", f"rate={u!r}")
         try:
             st = await self.pump.set_rate(u)
         except PumpAlarm as e:
@@ -411,9 +425,9 @@ class ControlLoop:
             self.event(t, "WARN", "pump_no_ack", f"pump did not take {u:.4g} mg/min: {e}")
             return
         self.last_status = st
-        if self.record is not None:
-            self.record.message(t, "pump", "rx", "status",
-                                f"rate={st.rate!r} running={st.running} volume_ml={st.volume_ml!r} alarm={st.alarm}")
+        if self._msg_sinks:
+            self._message(t, "pump", "rx", "status",
+                          f"rate={st.rate!r} running={st.running} volume_ml={st.volume_ml!r} alarm={st.alarm}")
         if st.alarm:
             self.pump_ok = False
             self.event(t, "WARN", "pump_alarm", f"pump alarm {st.alarm}")
@@ -424,25 +438,31 @@ class ControlLoop:
             self.pump_ok = True
         self.u_applied = st.rate if st.running or st.rate == 0 else 0.0
 
-    def _log_tick(self, k, t, y, y_sp, u_c, u, mode, valid) -> None:
+    def _message(self, t: float, device: str, direction: str, kind: str, text: str) -> None:
+        for sink in self._msg_sinks:
+            sink.message(t, device, direction, kind, text)
+
+    def _log_tick(self, k: int, t: float, y: float, y_sp: float, u_c: float, d: Decision, valid: bool) -> None:
+        """The tick into the result (metrics) and, as one TickRecord, to every sink."""
         r = self.result
+        u = self.u_applied
         r.ticks += 1
         r.t.append(t)
         r.y.append(y)
         r.y_sp.append(y_sp)
         r.u.append(u)
         r.closed.append(not self.plan.induction[k])
-        tel = self.ctrl.telemetry()
-        wall = time.time()
-        if self.record is not None:
-            extra = {"tel": tel, "ctrl": self.ctrl.state_dict(), "sup": self.sup.state_dict(include_ring=False),
+        if not self.sinks:
+            return
+        state = None
+        if self._state_wanted:
+            state = {"ctrl": self.ctrl.state_dict(), "sup": self.sup.state_dict(include_ring=False),
                      "val": self.validator.state_dict(), "operator_sp": self._operator_set_point,
                      "pump_ok": self.pump_ok}
-            self.record.tick(k, t, wall, y, valid, y_sp, u_c, u, mode, extra)
-        if self.telemetry is not None:
-            self.telemetry.log_tick(t, wall, y, y_sp, u_c, u, mode, xhat=tel.get("xhat"), integrator=tel.get("integrator"))
-        if self.status is not None:
-            self.status(k, t, y, y_sp, u_c, u, mode, [a.kind for a in self.sup.alarms.active()])
+        rec = TickRecord(k, t, time.time(), y, valid, y_sp, u_c, u, d.mode, tuple(a.kind for a in d.alarms),
+                         d.use_controller, self.ctrl.telemetry(), state)
+        for sink in self.sinks:
+            sink.tick(rec)
 
     async def shutdown(self) -> None:
         """Leave the pump in the supervisor's exit state: stopped (default) or holding its rate."""
@@ -462,5 +482,5 @@ class ControlLoop:
             self.event(t, "ALARM_HIGH", "pump_fault", f"could not put the pump in its exit state: {e}")
             with contextlib.suppress(DeviceError):
                 self.last_status = await self.pump.status()
-        if self.record is not None:
-            self.record.flush()
+        for sink in self.sinks:
+            sink.flush()

@@ -1,0 +1,129 @@
+"""A Config resolved into the parts of one session (no devices: see claddaemon.app).
+
+`build_session(cfg)` gives a `Session`: patient, scenario, timing, plan,
+controller design, controller and u_max; `build_safety` the supervisor and
+marker validator.  Everything here is core: it imports neither adapters/
+nor sim_devices/, so `claddaemon-sim` builds its bed from the same Session.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from .cohort import find_patient, load_cohort
+from .config import Config, ConfigError
+from .control.base import Controller
+from .control.design import DEFAULT_DESIGNS, ControllerDesign, DesignBasis, build_controllers
+from .model import NOMINAL, Patient
+from .scenario import PAPER, Scenario, load_scenario
+from .session import SessionPlan, Timing
+
+
+@dataclasses.dataclass(frozen=True)
+class Session:
+    """One session's resolved parts: patient, scenario, timing, per-tick plan, the
+    controller design and its (one-lane) controller, u_max (mg/min)."""
+
+    patient: Patient
+    scenario: Scenario
+    timing: Timing
+    plan: SessionPlan
+    design: ControllerDesign
+    controller: Controller
+    u_max: float
+
+
+def design_from_config(cfg: Config) -> ControllerDesign:
+    kind = cfg.session.controller
+    d = DEFAULT_DESIGNS[kind]
+    rho = cfg.controller.rho or d.rho
+    KI = cfg.controller.KI or d.KI
+    try:
+        return ControllerDesign(kind, rho if kind != "pid" else None, KI if kind == "ilqg" else 0.0)
+    except ValueError as e:
+        raise ConfigError(f"[controller]: {e}") from None
+
+
+def design_basis(cfg: Config, scenario: Scenario) -> DesignBasis:
+    """The nominal design basis of [controller] for this scenario's noise model."""
+    return DesignBasis(q_reading=cfg.controller.q_reading, noise_model=scenario.noise_model,
+                       kf_input=cfg.controller.kf_input)
+
+
+def build_session(cfg: Config) -> Session:
+    """Resolve patient, scenario, timing, plan and controller; raise ConfigError on bad input."""
+    s = cfg.session
+    try:
+        cohort = load_cohort(s.cohort or None) if (s.cohort or s.patient != "nominal") else []
+        patient = find_patient(s.patient, cohort) if s.patient != "nominal" else NOMINAL
+        scenario = load_scenario(s.scenario) if s.scenario else PAPER
+        scenario = scenario.replace(duration_min=s.duration_min) if s.duration_min != scenario.duration_min else scenario
+        timing = Timing(s.Tu_s, s.Ty_s or None, s.V)
+        plan = SessionPlan(scenario, timing)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    design = design_from_config(cfg)
+    basis = design_basis(cfg, scenario)
+    u_max = s.u_max_mg_kg_min * patient.weight
+    est = cfg.controller.estimator
+    [(ctrl, _)] = build_controllers([design], timing.Tu, timing.Ty, s.V, [u_max], basis,
+                                    "filterpy" if (est == "filterpy" and design.kind != "pid") else "steady")
+    return Session(patient, scenario, timing, plan, design, ctrl, u_max)
+
+
+def basis_model(cfg: Config, scenario: Scenario):
+    """The nominal linear model the designs (and the fallback feedforward) are based on."""
+    return design_basis(cfg, scenario).model
+
+
+def build_safety(cfg: Config, timing: Timing, u_max: float, model):
+    """The supervisor and marker validator from [safety] (claddaemon.safety.SafetyConfig fields)."""
+    from .safety import MarkerValidator, SafetyConfig, SafetySupervisor
+
+    d = {"marker_period_min": timing.Ty, "on_exit": cfg.pump.on_exit, **cfg.safety}
+    try:
+        sc = SafetyConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"[safety]: {e}") from None
+    return SafetySupervisor(sc, u_max, lambda y: float(model.u_for_y(y))), MarkerValidator(sc)
+
+
+def restored_supervisor(cfg: Config, timing: Timing, u_max: float, model, info, history):
+    """The supervisor of an interrupted session; the rolling-hour dose ring is rebuilt from the ticks
+    as the supervisor accounted them: tick i's read-back rate u_i over [t_i, t_{i+1}) (its window of
+    T_u, then any time no tick covered), the last tick's decided rate over its T_u."""
+    from .safety import SafetySupervisor
+    from .safety.supervisor import dose_pieces
+
+    state = dict(info.last_tick["extra"]["sup"])
+    t_last = float(info.last_tick["t_min"])
+    Tu = timing.Tu
+    t_all = [float(t) for t in history["t_min"]]
+    ring = []
+    for i, (t, u, extra) in enumerate(zip(t_all, history["u"], history["extra"])):
+        if i + 1 < len(t_all):
+            t1 = t_all[i + 1]
+            if t1 <= t_last - 60.0:
+                continue
+            rate = 0.0 if not math.isfinite(float(u)) else float(u)
+            ring.append([t, rate * min(Tu, t1 - t)])
+            if t1 - t > Tu * (1 + 1e-9):
+                ring.extend([list(p) for p in dose_pieces(t + Tu, t1, rate, Tu)])
+        else:  # the last tick: the supervisor's own decided rate (its "rate" in the recorded state)
+            ring.append([t, float(state["rate"]) * Tu])
+    state["dose_ring"] = [e for e in ring if e[0] > t_last - 60.0]
+    sc = build_safety(cfg, timing, u_max, model)[0].config
+    try:
+        return SafetySupervisor.from_state(sc, u_max, lambda y: float(model.u_for_y(y)), state)
+    except ValueError as e:
+        raise ConfigError(f"session {info.id}: {e}") from None
+
+
+def config_from_dict(d: dict) -> Config:
+    """A Config from Config.to_dict() output (e.g. the one stored in a session record)."""
+    cfg = Config()
+    for section, table in d.items():
+        for key, value in (table or {}).items():
+            cfg.set(section, key, value, where="recorded config")
+    return cfg

@@ -1,0 +1,87 @@
+"""The built-in tick sinks: session record, rerun telemetry, status line.
+
+Each is a `claddaemon.loop.tick.TickSink`; the loop hands every TickRecord
+and LoopEvent to each sink of its list (docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any
+
+from .loop.tick import LoopEvent, TickRecord, TickSink
+
+
+class RecordSink(TickSink):
+    """Ticks, events and device messages into a SessionRecord (claddaemon.record, docs/record.md).
+
+    The tick's "extra" JSON holds the controller telemetry ("tel") and the
+    state a resumed session needs ("ctrl", "sup", "val", "operator_sp", "pump_ok").
+    """
+
+    wants_state = True
+
+    def __init__(self, record: Any):
+        self.record = record
+
+    def tick(self, rec: TickRecord) -> None:
+        extra = {"tel": rec.tel, **(rec.state or {})}
+        self.record.tick(rec.k, rec.t, rec.wall, rec.y, rec.valid, rec.y_sp, rec.u_c, rec.u, rec.mode, extra)
+
+    def event(self, ev: LoopEvent) -> None:
+        self.record.event(ev.t, ev.level, ev.kind, ev.message, ev.data)
+
+    def message(self, t: float, device: str, direction: str, kind: str, text: str) -> None:
+        self.record.message(t, device, direction, kind, text)
+
+    def flush(self) -> None:
+        self.record.flush()
+
+
+class TelemetrySink(TickSink):
+    """Ticks (marker, rates, estimates, integrator) and events into rerun (claddaemon.telemetry)."""
+
+    def __init__(self, telemetry: Any):
+        self.telemetry = telemetry
+
+    def tick(self, rec: TickRecord) -> None:
+        tel = rec.tel
+        self.telemetry.log_tick(rec.t, rec.wall, rec.y, rec.y_sp, rec.u_c, rec.u, rec.mode,
+                                xhat=tel.get("xhat"), integrator=tel.get("integrator"))
+
+    def event(self, ev: LoopEvent) -> None:
+        self.telemetry.log_event(ev.t, ev.level, ev.kind, ev.message)
+
+
+STATUS_HEADER = ("# status every {every} tick(s): t = session time; y = marker (0-1; n/a = no valid sample); "
+                 "sp = set point; u_c = the controller's requested rate; u = the rate the pump was commanded "
+                 "after the safety supervisor (mg/min); mode = supervisor mode; ALARMS = active alarm kinds")
+
+
+class StatusLine(TickSink):
+    """Compact per-tick status line on stdout, after a header saying what its columns are:
+    every `every` ticks and whenever the alarms change."""
+
+    def __init__(self, every: int, stream=None):
+        self.every = max(1, every)
+        self.stream = sys.stdout if stream is None else stream
+        self._last_alarms: tuple[str, ...] = ()
+        self._header = False
+
+    def tick(self, rec: TickRecord) -> None:
+        alarms = rec.alarms
+        changed = alarms != self._last_alarms
+        self._last_alarms = alarms
+        if rec.k % self.every and not changed:
+            return
+        if not self._header:
+            self.stream.write(STATUS_HEADER.format(every=self.every) + "\n")
+            self._header = True
+        y, u_c = rec.y, rec.u_c
+        ys = f"{y:6.3f}" if math.isfinite(y) else "   n/a"
+        ucs = f"{u_c:7.2f}" if math.isfinite(u_c) else "    n/a"
+        al = f"  ALARMS: {', '.join(alarms)}" if alarms else ""
+        self.stream.write(f"t={rec.t:7.2f} min  y={ys} sp={rec.y_sp:5.3f}  u_c={ucs}  u={rec.u:6.2f} mg/min  "
+                          f"{rec.mode:<9}{al}\n")
+        self.stream.flush()
