@@ -23,7 +23,8 @@ from .build import Session, basis_model, build_safety, build_session, config_fro
 from .config import Config, ConfigError
 from .loop.clock import Clock, parse_speed
 from .loop.daemon import ControlLoop
-from .sinks import RecordSink, StatusLine, TelemetrySink
+from .registry import SINKS, TRANSPORTS, RegistryError
+from .sinks import SinkContext
 from .study.metrics import METRICS
 
 log = logging.getLogger("claddaemon")
@@ -146,25 +147,18 @@ def _safety(cfg: Config, s: Session, record, resume, devices: DeviceSet):
 
 
 def _sinks(cfg: Config, stack: contextlib.AsyncExitStack, record, quiet: bool, clock: Clock) -> list:
-    """The tick sinks of [output]: the record, rerun telemetry, the status line (not with quiet)."""
-    sinks = [RecordSink(record)] if record is not None else []
-    if cfg.output.rerun != "off":
-        from .telemetry import Telemetry
-
+    """The tick sinks named in [output] sinks (entry-point group claddaemon.sinks), in order; each
+    factory(cfg, stack, ctx) returns its sink or None when its output is off (no record, rerun off, quiet)."""
+    ctx = SinkContext(record=record, quiet=quiet, lockstep=math.isinf(clock.speed))
+    sinks = []
+    for name in cfg.output.sinks:
         try:
-            if cfg.output.rerun == "save":  # private before the recorder writes into it
-                import os
-
-                os.close(os.open(cfg.output.rerun_target, os.O_WRONLY | os.O_CREAT, 0o600))
-                os.chmod(cfg.output.rerun_target, 0o600)
-            telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
-        except (OSError, ValueError, RuntimeError) as e:
-            raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
-                              f"{cfg.output.rerun_target!r} (--rerun): {e}") from None
-        stack.callback(telemetry.close)
-        sinks.append(TelemetrySink(telemetry))
-    if not quiet:
-        sinks.append(StatusLine(cfg.output.status_every or (120 if math.isinf(clock.speed) else 1)))
+            factory = SINKS.get(name)
+        except RegistryError as e:
+            raise ConfigError(f"[output] sinks: {e}") from None
+        sink = factory(cfg, stack, ctx)
+        if sink is not None:
+            sinks.append(sink)
     return sinks
 
 
@@ -315,8 +309,8 @@ def _replay(bed, history) -> None:
 
 async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool, session: Session,
                        clock: Clock | None = None, events=None) -> DeviceSet:
-    """The devices of the configured transport; with sim, on a simulated bed (DeviceSet.bed)."""
-    kind = cfg.transport.kind
+    """The devices of the transport registered as [transport] kind (entry-point group
+    claddaemon.transports); with sim, on a simulated bed (DeviceSet.bed)."""
     bed = None
     if sim:
         from sim_devices.bed import SimBed
@@ -330,22 +324,11 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
                      cfg.pump.concentration_mg_ml)
         for f in cfg.sim.faults:
             bed.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))
-    if kind == "embedded":
-        if bed is None:
-            raise ConfigError("transport 'embedded' runs only with --sim (real devices need --transport zenoh or serial)")
-        from adapters.embedded import EmbeddedBed
-
-        eb = EmbeddedBed(bed)
-        return DeviceSet(eb.monitor, eb.pump, eb.clock, bed)
-    if kind == "zenoh":
-        from .transports import open_zenoh
-
-        return DeviceSet(*await open_zenoh(cfg, stack, bed), bed)
-    if kind == "serial":
-        from .transports import open_serial
-
-        return DeviceSet(*await open_serial(cfg, stack, bed, clock=clock, events=events, u_max=session.u_max), bed)
-    raise ConfigError(f"[transport] kind {kind!r}")
+    try:
+        opener = TRANSPORTS.get(cfg.transport.kind)
+    except RegistryError as e:
+        raise ConfigError(f"[transport] kind: {e}") from None
+    return await opener(cfg, stack, session, bed, clock, events)
 
 
 def main_run(cfg: Config, sim: bool, quiet: bool = False, new_session: bool = False) -> int:

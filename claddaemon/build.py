@@ -14,7 +14,7 @@ import math
 from .cohort import find_patient, load_cohort
 from .config import Config, ConfigError
 from .control.base import Controller
-from .control.design import DEFAULT_DESIGNS, ControllerDesign, DesignBasis, build_controllers
+from .control.design import ControllerDesign, DesignBasis, build_controllers, controller_kind
 from .model import NOMINAL, Patient
 from .scenario import PAPER, Scenario, load_scenario
 from .session import SessionPlan, Timing
@@ -35,12 +35,10 @@ class Session:
 
 
 def design_from_config(cfg: Config) -> ControllerDesign:
-    kind = cfg.session.controller
-    d = DEFAULT_DESIGNS[kind]
-    rho = cfg.controller.rho or d.rho
-    KI = cfg.controller.KI or d.KI
+    """The [session] controller kind with its design parameters from [controller] (0 = the kind's default)."""
     try:
-        return ControllerDesign(kind, rho if kind != "pid" else None, KI if kind == "ilqg" else 0.0)
+        kind = controller_kind(cfg.session.controller)
+        return ControllerDesign(kind.name, kind.from_config(cfg.controller))
     except ValueError as e:
         raise ConfigError(f"[controller]: {e}") from None
 
@@ -68,7 +66,7 @@ def build_session(cfg: Config) -> Session:
     u_max = s.u_max_mg_kg_min * patient.weight
     est = cfg.controller.estimator
     [(ctrl, _)] = build_controllers([design], timing.Tu, timing.Ty, s.V, [u_max], basis,
-                                    "filterpy" if (est == "filterpy" and design.kind != "pid") else "steady")
+                                    "filterpy" if (est == "filterpy" and design.spec.uses_estimator) else "steady")
     return Session(patient, scenario, timing, plan, design, ctrl, u_max)
 
 

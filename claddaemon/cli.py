@@ -42,7 +42,8 @@ def run_parser() -> argparse.ArgumentParser:
                     "probe, replay).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sim", action="store_true", help="simulate patient, pump and monitor (no hardware)")
-    p.add_argument("--controller", choices=["pid", "lqg", "ilqg"], help="control law (default pid)")
+    p.add_argument("--controller", metavar="KIND",
+                   help="control law: a registered controller kind (built in: pid, lqg, ilqg; default pid)")
     p.add_argument("--speed", help="1 = wall clock (default), N = N x faster, max = lock-step as fast as possible")
     p.add_argument("--duration", type=float, metavar="MIN", help="session length in min (default 600)")
     p.add_argument("--patient", metavar="ID", help="'nominal' (default; the paper's) or a cohort id")
@@ -51,8 +52,8 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="noise seed (default 0)")
     p.add_argument("--config", metavar="FILE", help="TOML configuration (see deploy/claddaemon.example.toml)")
     p.add_argument("--bed", help="bed name, the zenoh key prefix clad/<bed>/ (default bed1)")
-    p.add_argument("--transport", choices=["embedded", "zenoh", "serial"],
-                   help="device transport: embedded (in-process sim; default with --sim), zenoh, serial")
+    p.add_argument("--transport", metavar="KIND",
+                   help="device transport, a registered one: embedded (in-process sim; default with --sim), zenoh, serial")
     p.add_argument("--connect", metavar="ENDPOINT", action="append", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--ctl-listen", metavar="ENDPOINT", action="append",
                    help="accept operator commands (claddaemon ctl) on this zenoh endpoint: 'local' (a unix socket "

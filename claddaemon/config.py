@@ -21,7 +21,7 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass
 class SessionCfg:
-    controller: str = "pid"  # pid | lqg | ilqg
+    controller: str = "pid"  # a registered controller kind: pid | lqg | ilqg (claddaemon.controllers)
     patient: str = "nominal"  # nominal or a cohort id
     cohort: str = ""  # cohort CSV (default: the packaged cohort44)
     scenario: str = ""  # scenario TOML (default: the paper's)
@@ -53,7 +53,9 @@ class PumpCfg:
 
 @dataclasses.dataclass
 class TransportCfg:
-    kind: str = "embedded"  # embedded | zenoh | serial
+    kind: str = "embedded"  # a registered transport: embedded | zenoh | serial (claddaemon.transports)
+    pump: str = "sim"  # embedded transport: the registered pump on the simulated bed (claddaemon.pumps)
+    monitor: str = "sim"  # embedded transport: the registered monitor on the simulated bed (claddaemon.monitors)
     zenoh_connect: list = dataclasses.field(default_factory=list)  # e.g. ["tcp/127.0.0.1:7447"]
     zenoh_listen: list = dataclasses.field(default_factory=list)
     ctl_listen: list = dataclasses.field(default_factory=list)  # operator commands (claddaemon ctl); [] = off; e.g. ["tcp/127.0.0.1:7448"]
@@ -76,6 +78,8 @@ class OutputCfg:
     summary_json: str = ""
     capture: str = ""  # serial byte capture (JSON Lines, claddaemon/capture.py; "" = none)
     status_every: int = 0  # ticks between status lines (0: 1 when paced, 120 in lock-step)
+    # tick sinks, in order (claddaemon.sinks); each is off when its output is (no record, rerun off, -q)
+    sinks: list = dataclasses.field(default_factory=lambda: ["record", "telemetry", "status"])
 
 
 @dataclasses.dataclass
@@ -105,16 +109,32 @@ SECTIONS = {"sim": SimCfg, "session": SessionCfg, "controller": ControllerCfg, "
             "transport": TransportCfg, "output": OutputCfg,
             "security": SecurityCfg}
 CHOICES = {
-    ("session", "controller"): ("pid", "lqg", "ilqg"),
+    ("session", "controller"): lambda: _registered("controllers"),
     ("controller", "q_reading"): ("scalar", "component"),
     ("controller", "kf_input"): ("applied", "applied-integral", "lqg"),
     ("controller", "estimator"): ("filterpy", "steady"),
     ("pump", "on_exit"): ("stop", "hold"),
-    ("transport", "kind"): ("embedded", "zenoh", "serial"),
+    ("transport", "kind"): lambda: _registered("transports"),
+    ("transport", "pump"): lambda: _registered("pumps"),
+    ("transport", "monitor"): lambda: _registered("monitors"),
     ("transport", "marker"): ("bsr", "bis"),
     ("transport", "monitor_channel"): ("combined", "ch1", "ch2"),
     ("output", "rerun"): ("off", "spawn", "connect", "save"),
 }
+def _registered(group: str) -> tuple[str, ...]:
+    """The names registered in claddaemon.<group> (controllers in their kinds' order)."""
+    from . import registry
+
+    if group == "controllers":
+        from .control.design import controller_kinds
+
+        return controller_kinds()
+    try:
+        return getattr(registry, group.upper()).names()
+    except registry.RegistryError as e:
+        raise ConfigError(str(e)) from None
+
+
 POSITIVE = {("session", "duration_min"), ("session", "Tu_s"), ("session", "u_max_mg_kg_min"),
             ("pump", "concentration_mg_ml"), ("pump", "timeout_s"), ("transport", "pump_baud"),
             ("transport", "monitor_baud"), ("transport", "syringe_diameter_mm"), ("transport", "wait_s")}
@@ -149,6 +169,8 @@ class Config:
         default = getattr(type(obj)(), key)
         v = _coerce(value, default, f"{where}: [{section}] {key}")
         choices = CHOICES.get((section, key))
+        if callable(choices):
+            choices = choices()
         if choices and v not in choices:
             raise ConfigError(f"{where}: [{section}] {key} = {v!r}; allowed: {', '.join(choices)}")
         if (section, key) in POSITIVE and not v > 0:

@@ -6,6 +6,7 @@ and LoopEvent to each sink of its list (docs/architecture.md).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from typing import Any
@@ -85,3 +86,52 @@ class StatusLine(TickSink):
         self.stream.write(f"t={rec.t:7.2f} min  y={ys} sp={rec.y_sp:5.3f}  u_c={ucs}  u={rec.u:6.2f} mg/min  "
                           f"{rec.mode:<9}{al}\n")
         self.stream.flush()
+
+
+# ------------------------------------------------------------------ registered factories
+# Each is an entry point of the group claddaemon.sinks (pyproject.toml), named in [output] sinks:
+# factory(cfg, stack, ctx) -> TickSink, or None when that output is off.
+
+
+@dataclasses.dataclass(frozen=True)
+class SinkContext:
+    """What a sink factory may use besides the config: the open session record (or None),
+    quiet (no status lines) and lockstep (the session runs as fast as it can)."""
+
+    record: Any = None
+    quiet: bool = False
+    lockstep: bool = False
+
+
+def record_sink(cfg, stack, ctx: SinkContext) -> TickSink | None:
+    """The session record ([output] record), if one is open."""
+    return RecordSink(ctx.record) if ctx.record is not None else None
+
+
+def telemetry_sink(cfg, stack, ctx: SinkContext) -> TickSink | None:
+    """Rerun telemetry ([output] rerun != off)."""
+    if cfg.output.rerun == "off":
+        return None
+    from .telemetry import Telemetry
+
+    from .config import ConfigError
+
+    try:
+        if cfg.output.rerun == "save":  # private before the recorder writes into it
+            import os
+
+            os.close(os.open(cfg.output.rerun_target, os.O_WRONLY | os.O_CREAT, 0o600))
+            os.chmod(cfg.output.rerun_target, 0o600)
+        telemetry = Telemetry(cfg.output.rerun, cfg.output.rerun_target or None, bed=cfg.session.bed)
+    except (OSError, ValueError, RuntimeError) as e:
+        raise ConfigError(f"[output] rerun = {cfg.output.rerun!r}, rerun_target = "
+                          f"{cfg.output.rerun_target!r} (--rerun): {e}") from None
+    stack.callback(telemetry.close)
+    return TelemetrySink(telemetry)
+
+
+def status_sink(cfg, stack, ctx: SinkContext) -> TickSink | None:
+    """The status line (not with -q): every [output] status_every ticks (0: 1 when paced, 120 in lock-step)."""
+    if ctx.quiet:
+        return None
+    return StatusLine(cfg.output.status_every or (120 if ctx.lockstep else 1))

@@ -70,3 +70,54 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
     from .serial_transport import open_serial as _open_serial
 
     return await _open_serial(cfg, stack, bed, clock=clock, events=events, u_max=u_max)
+
+
+# ------------------------------------------------------------------ registered transports and sim devices
+# Each transport is an entry point of the group claddaemon.transports (pyproject.toml): an async opener
+# (cfg, stack, session, bed, clock, events) -> DeviceSet; session: claddaemon.build.Session; bed: the
+# SimBed with --sim, else None; clock: the session clock; events: where link events go.
+
+
+async def embedded(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
+    """In-process devices on the SimBed (--sim only); the pump and the monitor are the ones registered
+    as [transport] pump / monitor (entry-point groups claddaemon.pumps / claddaemon.monitors), each
+    made by factory(cfg, eb) from the EmbeddedBed eb (its .bed, .pump, .monitor, .clock)."""
+    from adapters.embedded import EmbeddedBed
+
+    from .config import ConfigError
+    from .devices import DeviceSet
+    from .registry import MONITORS, PUMPS, RegistryError
+
+    if bed is None:
+        raise ConfigError("transport 'embedded' runs only with --sim (real devices need --transport zenoh or serial)")
+    eb = EmbeddedBed(bed)
+    try:
+        pump = PUMPS.get(cfg.transport.pump)(cfg, eb)
+        monitor = MONITORS.get(cfg.transport.monitor)(cfg, eb)
+    except RegistryError as e:
+        raise ConfigError(f"[transport]: {e}") from None
+    return DeviceSet(monitor, pump, eb.clock, bed)
+
+
+async def zenoh_devices(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
+    """The zenoh transport (open_zenoh) as a DeviceSet."""
+    from .devices import DeviceSet
+
+    return DeviceSet(*await open_zenoh(cfg, stack, bed), bed)
+
+
+async def serial_devices(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
+    """The serial transport (open_serial: NE-1000 pump, BIS Vista monitor) as a DeviceSet."""
+    from .devices import DeviceSet
+
+    return DeviceSet(*await open_serial(cfg, stack, bed, clock=clock, events=events, u_max=session.u_max), bed)
+
+
+def sim_pump(cfg: Config, eb):
+    """The simulated bed's own pump (claddaemon.pumps "sim")."""
+    return eb.pump
+
+
+def sim_monitor(cfg: Config, eb):
+    """The simulated bed's own monitor (claddaemon.monitors "sim")."""
+    return eb.monitor

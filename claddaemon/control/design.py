@@ -1,53 +1,85 @@
 """Controller designs and their construction for lanes.
 
-A ControllerDesign names one of the paper's controllers (PID; LQG with rho;
-ILQG with rho and K_I).  `build_controllers` turns a list of per-lane designs
-into as few vectorised controller objects as possible (one PID, one LQG
-family), the same classes the daemon uses for its single lane.
+A ControllerDesign names a registered controller kind (claddaemon.control.kinds:
+the paper's PID, LQG with rho, ILQG with rho and K_I, or a third party's) and its
+design parameters.  `build_controllers` turns a list of per-lane designs into
+one vectorised controller object per family (one PID, one LQG/ILQG), the same
+classes the daemon uses for its single lane.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any
 
 import numpy as np
 
 from ..model import NOMINAL, LinearModel, Patient, linearise
-from .estimators import FilterpyKF, SteadyStateKF
-from .lqg import LQGController
 from .lqg_design import LQGDesign, design_lqg
-from .pid import PIDController
 
-KINDS = ("pid", "lqg", "ilqg")
+def controller_kind(name: str):
+    """The registered ControllerKind `name` (entry-point group claddaemon.controllers); ValueError if unknown."""
+    from ..registry import CONTROLLERS, RegistryError
+
+    try:
+        return CONTROLLERS.get(name)
+    except RegistryError as e:
+        raise ValueError(str(e)) from None
 
 
-@dataclasses.dataclass(frozen=True)
+def controller_kinds() -> tuple[str, ...]:
+    """The registered controller kinds, in their kinds' order (the paper's pid, lqg, ilqg first)."""
+    from ..registry import CONTROLLERS, RegistryError
+
+    try:
+        names = CONTROLLERS.names()
+    except RegistryError as e:
+        raise ValueError(str(e)) from None
+    return tuple(sorted(names, key=lambda n: (CONTROLLERS.get(n).order, n)))
+
+
+@dataclasses.dataclass(frozen=True, init=False)
 class ControllerDesign:
-    """kind: pid | lqg | ilqg; rho: LQR state weight on x4 (lqg/ilqg); KI: ILQG integral gain."""
+    """A controller kind and its design parameters (the kind's validated Params dataclass).
+
+    ControllerDesign("pid"), ControllerDesign("lqg", rho=1e13), ControllerDesign("ilqg", 1e13, 10.0):
+    positional values are the Params fields in order; a Params instance may be given as is.
+    """
 
     kind: str
-    rho: float | None = None
-    KI: float = 0.0
+    params: Any
 
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"controller kind {self.kind!r} is not one of {KINDS}")
-        if self.kind == "pid" and (self.rho is not None or self.KI):
-            raise ValueError("pid takes no rho or KI (its gains come from the tuner)")
-        if self.kind in ("lqg", "ilqg") and not (self.rho and self.rho > 0):
-            raise ValueError(f"{self.kind} needs rho > 0, got {self.rho}")
-        if self.kind == "lqg" and self.KI:
-            raise ValueError("lqg has KI = 0; use kind 'ilqg' for integral action")
-        if self.kind == "ilqg" and not self.KI > 0:
-            raise ValueError(f"ilqg needs KI > 0, got {self.KI}")
+    def __init__(self, kind: str, *values, **named):
+        k = controller_kind(kind)
+        if len(values) == 1 and not named and isinstance(values[0], k.Params):
+            p = values[0]
+        else:
+            p = k.params(*values, **named)
+        object.__setattr__(self, "kind", kind)
+        object.__setattr__(self, "params", p)
+
+    @property
+    def spec(self):
+        """The ControllerKind."""
+        return controller_kind(self.kind)
+
+    @property
+    def rho(self) -> float | None:
+        """The LQR weight of LQG-family designs (None for kinds without one)."""
+        return getattr(self.params, "rho", None)
+
+    @property
+    def KI(self) -> float:
+        """The integral gain of ILQG designs (0 for kinds without one)."""
+        return getattr(self.params, "KI", 0.0)
 
     @property
     def label(self) -> str:
-        if self.kind == "pid":
-            return "pid"
-        s = f"{self.kind} rho={self.rho:g}"
-        return s + (f" KI={self.KI:g}" if self.kind == "ilqg" else "")
+        return self.spec.label(self.params)
+
+    def __repr__(self) -> str:
+        return f"ControllerDesign({self.kind!r}, {self.params!r})"
 
 
 PAPER_DESIGNS = (
@@ -57,7 +89,21 @@ PAPER_DESIGNS = (
     ControllerDesign("ilqg", rho=1e13, KI=10.0),
     ControllerDesign("ilqg", rho=1e6, KI=1.0),
 )
-DEFAULT_DESIGNS = {"pid": PAPER_DESIGNS[0], "lqg": PAPER_DESIGNS[1], "ilqg": PAPER_DESIGNS[3]}
+
+
+def default_design(kind: str) -> ControllerDesign:
+    """The kind's default design (its Params defaults; the paper's first design of each of its kinds)."""
+    return ControllerDesign(kind)
+
+
+class _Defaults(dict):
+    """DEFAULT_DESIGNS[kind]: the default design of any registered kind."""
+
+    def __missing__(self, kind: str) -> ControllerDesign:
+        return default_design(kind)
+
+
+DEFAULT_DESIGNS = _Defaults()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,28 +162,14 @@ def build_controllers(designs: list[ControllerDesign], Tu: float, Ty: float, V, 
     """
     u_max = np.broadcast_to(np.asarray(u_max, dtype=float), (len(designs),))
     V = np.broadcast_to(np.asarray(V, dtype=float), (len(designs),))
-    T_update = max(Tu, Ty)
+    families: dict[str, list[int]] = {}
+    for i, d in enumerate(designs):
+        families.setdefault(d.spec.family, []).append(i)
     out = []
-    pid_lanes = [i for i, d in enumerate(designs) if d.kind == "pid"]
-    lqg_lanes = [i for i, d in enumerate(designs) if d.kind != "pid"]
-    if pid_lanes:
-        t = pid_tuning(basis, Tu)
-        ctrl = PIDController(t.Kp, t.Ki, t.Kd, t.Tf, basis.model.u_o, u_max[pid_lanes], basis.anti_windup)
-        out.append((ctrl, _index(pid_lanes)))
-    if lqg_lanes:
-        ds = [lqg_design(basis, designs[i].rho, designs[i].KI, float(V[i]), T_update) for i in lqg_lanes]
-        Kc = np.stack([d.Kc for d in ds])
-        KI = np.array([d.KI for d in ds])
-        if estimator == "steady":
-            est = SteadyStateKF(basis.model, np.stack([d.L for d in ds]))
-        elif estimator == "filterpy":
-            if len(ds) != 1:
-                raise ValueError("the filterpy estimator runs one lane")
-            est = FilterpyKF(basis.model, ds[0].W, ds[0].Rd, ds[0].P_prior)
-        else:
-            raise ValueError(f"estimator must be 'steady' or 'filterpy', not {estimator!r}")
-        out.append((LQGController(basis.model, Kc, KI, est, u_max[lqg_lanes], basis.kf_input, basis.feedthrough,
-                                  basis.anti_windup), _index(lqg_lanes)))
+    for lanes in families.values():
+        kind = designs[lanes[0]].spec
+        ctrl = kind.build([designs[i].params for i in lanes], Tu, Ty, V[lanes], u_max[lanes], basis, estimator)
+        out.append((ctrl, _index(lanes)))
     return out
 
 

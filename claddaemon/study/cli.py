@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 from ..cohort import CohortError, load_cohort
-from ..control.design import KINDS, PAPER_DESIGNS, ControllerDesign, DesignBasis
+from ..control.design import PAPER_DESIGNS, ControllerDesign, DesignBasis, controller_kind, controller_kinds
 from ..model import NOMINAL
 from ..scenario import PAPER, ScenarioError, load_scenario
 from .paper import PAPER_TUS, PAPER_VS, paper_findings, write_outputs
@@ -18,16 +18,19 @@ from .progress import Progress
 from .runner import run_study
 
 
+def _spellings() -> str:
+    """'pid | lqg:RHO | ilqg:RHO:KI': every registered kind's command-line spelling."""
+    return " | ".join(controller_kind(k).spelling for k in controller_kinds())
+
+
 def _design(text: str) -> ControllerDesign:
-    """'pid', 'lqg:1e13', 'ilqg:1e13:10'."""
-    parts = text.split(":")
+    """'pid', 'lqg:1e13', 'ilqg:1e13:10': a registered kind and its values (ControllerKind.parse)."""
+    name, *values = text.split(":")
     try:
-        kind = parts[0]
-        rho = float(parts[1]) if len(parts) > 1 else None
-        KI = float(parts[2]) if len(parts) > 2 else 0.0
-        return ControllerDesign(kind, rho, KI)
-    except (ValueError, IndexError) as e:
-        raise argparse.ArgumentTypeError(f"{text!r}: {e}; use pid | lqg:RHO | ilqg:RHO:KI") from None
+        kind = controller_kind(name)
+        return ControllerDesign(kind.name, kind.parse(values))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: {e}; use {_spellings()}") from None
 
 
 class OutDirError(ValueError):
@@ -89,7 +92,8 @@ def parser() -> argparse.ArgumentParser:
                            help="run the chunks on a local dask cluster of N worker processes (127.0.0.1 only)")
         if name == "run":
             q.add_argument("--design", type=_design, action="append", metavar="SPEC",
-                           help="pid | lqg:RHO | ilqg:RHO:KI (repeatable; default: the paper's five)")
+                           help="a registered kind and its design values, e.g. pid | lqg:RHO | ilqg:RHO:KI "
+                                "(repeatable; default: the paper's five)")
             q.add_argument("--Tu", type=float, action="append", metavar="S", help="pump period in s (repeatable; default 5 10)")
             q.add_argument("--Ty", type=float, metavar="S", help="monitor period in s (default = T_u)")
             q.add_argument("--V", type=float, action="append", help="noise intensity (repeatable; default 1e-6 1e-4)")

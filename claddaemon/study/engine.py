@@ -100,7 +100,12 @@ def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int =
     reports once per family).
     """
     basis = basis or DesignBasis(q_reading="scalar", noise_model=scenario.noise_model)
+    no_kernel = sorted({ln.design.kind for ln in lanes if not ln.design.spec.kernel})
+    if engine is None and no_kernel:
+        engine = "numpy"  # a controller kind without a compiled kernel runs on the reference engine
     engine = engine or default_engine()
+    if engine == "numba" and no_kernel:
+        raise ValueError(f"controller kind(s) {', '.join(no_kernel)} have no numba kernel; use engine 'numpy'")
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, not {engine!r}")
     if engine == "numba":

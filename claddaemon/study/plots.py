@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..control.design import controller_kinds
 from ..model import NOMINAL
 
 PERCENTILES = (5, 25, 50, 75, 95)
@@ -147,11 +148,8 @@ def _legend_handles(n_cohort: int, n_sample: int):
 
 
 def design_label(d) -> str:
-    """'PID', 'LQG \u03c1=1e13', 'ILQG \u03c1=1e13, K_I=10'."""
-    if d.kind == "pid":
-        return "PID"
-    s = f"{d.kind.upper()} \u03c1={d.rho:.0e}".replace("e+", "e")
-    return s + (f", K_I={d.KI:g}" if d.kind == "ilqg" else "")
+    """The design's figure label (its kind's plot_label: 'PID', 'LQG \u03c1=1e13', 'ILQG \u03c1=1e13, K_I=10')."""
+    return d.spec.plot_label(d.params)
 
 
 def cond_label(Tu, V) -> str:
@@ -184,7 +182,7 @@ def trajectory_figures(res, out: Path, cells: dict | None = None, done=None) -> 
     cells = cell_summaries(res) if cells is None else cells
     conds = list(dict.fromkeys((Tu, V) for _, Tu, V in cells))
     paths = {}
-    for kind in ("pid", "lqg", "ilqg"):
+    for kind in controller_kinds():
         designs = list(dict.fromkeys(d for d, _, _ in cells if d.kind == kind))
         if not designs:
             continue
@@ -274,7 +272,7 @@ def metrics_figure(res, out: Path, paper: dict | None = None) -> dict[str, Path]
                 ax.set_yscale("symlog", linthresh=1.0, linscale=0.6)
             _percent_ticks(ax, 0.1 if m == "inacc" else 1.0)
             for j, d in enumerate(ds):
-                ref = (paper or {}).get((d.kind, d.rho, d.KI if d.kind == "ilqg" else None, cond[0], cond[1]))
+                ref = (paper or {}).get((d.kind, d.rho, d.KI or None, cond[0], cond[1]))
                 if ref is not None:
                     ax.plot(j + 1, ref[ri], marker="D", color=COL_NOMINAL, ms=5, zorder=5)
                     shown_paper = True

@@ -39,7 +39,7 @@ class StudyResult:
             for i, ln in enumerate(g.lanes):
                 d = ln.design
                 yield {
-                    "controller": d.kind, "rho": d.rho if d.rho is not None else "", "KI": d.KI if d.kind == "ilqg" else "",
+                    "controller": d.kind, "rho": d.rho if d.rho is not None else "", "KI": d.KI if d.KI else "",
                     "Tu_s": g.timing.Tu_s, "V": ln.V, "patient": ln.patient.id,
                     **{k: float(v[i]) for k, v in cols.items()},
                 }

@@ -1,0 +1,176 @@
+"""Controller kinds: what a kind is, and the paper's three (PID, LQG, ILQG).
+
+A `ControllerKind` owns its design parameters (a frozen, validated
+dataclass), their spelling on the command line (``ilqg:RHO:KI``) and in the
+config's [controller] table (keys = the dataclass's `config_keys`), its label,
+and how to build one vectorised controller for many lanes of its family.
+Kinds are registered as entry points in the group ``claddaemon.controllers``
+(pyproject.toml), so a third-party package adds one without touching this
+repository (docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerKind:
+    """One controller kind.
+
+    name: its registered name (CLI, config, record); Params: the frozen
+    design-parameter dataclass (defaults = the kind's default design; its
+    __post_init__ validates and raises ValueError); cli_fields: the Params
+    fields spelled positionally after the name (``lqg:RHO``); config_keys:
+    the [controller] keys that set Params fields (0 means "the default");
+    family: kinds with the same family are built into one controller object;
+    build(params_list, Tu, Ty, V, u_max, basis, estimator) -> Controller for
+    those lanes (Tu, Ty in min, V and u_max arrays per lane); label(params)
+    -> text; kernel: the study has a compiled (numba) kernel for the family;
+    uses_estimator: the daemon's [controller] estimator applies.
+    """
+
+    name: str
+    Params: type
+    build: Callable[..., Any]
+    label: Callable[[Any], str]
+    cli_fields: tuple[str, ...] = ()
+    config_keys: tuple[str, ...] = ()
+    family: str = ""
+    kernel: bool = False
+    uses_estimator: bool = False
+    help: str = ""
+    order: float = 100.0  # where it is listed (CLI help, errors); the paper's kinds 0-2
+    figure_label: Callable[[Any], str] | None = None  # for figures; default label
+
+    def __post_init__(self):
+        if not self.family:
+            object.__setattr__(self, "family", self.name)
+
+    def plot_label(self, params) -> str:
+        """The design's label in figures (figure_label, else label)."""
+        return (self.figure_label or self.label)(params)
+
+    @property
+    def spelling(self) -> str:
+        """The command-line spelling, e.g. ``ilqg:RHO:KI``."""
+        return ":".join([self.name, *(f.upper() for f in self.cli_fields)])
+
+    def params(self, *values, **named) -> Any:
+        """Params from positional values (in field order) and keywords; ValueError names what is wrong."""
+        try:
+            return self.Params(*values, **named)
+        except TypeError as e:
+            fields = [f.name for f in dataclasses.fields(self.Params)]
+            raise ValueError(f"controller {self.name!r} takes {', '.join(fields) or 'no parameters'}: {e}") from None
+
+    def parse(self, values: list[str]) -> Any:
+        """Params from the command-line values after the name (``["1e13", "10"]``)."""
+        if len(values) > len(self.cli_fields):
+            raise ValueError(f"{self.name} takes {len(self.cli_fields)} value(s): {self.spelling}")
+        try:
+            nums = {f: float(v) for f, v in zip(self.cli_fields, values)}
+        except ValueError as e:
+            raise ValueError(f"{self.spelling}: {e}") from None
+        return self.params(**nums)
+
+    def from_config(self, table: Any) -> Any:
+        """Params from the [controller] table (an object with the config_keys as attributes; 0 = default)."""
+        named = {k: getattr(table, k) for k in self.config_keys if getattr(table, k, 0)}
+        return self.params(**named)
+
+
+def _positive(name: str, v) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
+# ------------------------------------------------------------------ the paper's kinds
+
+@dataclasses.dataclass(frozen=True)
+class PIDParams:
+    """PID has no design parameters here: its gains come from the tuner (control.pidtune, basis.pid_wc)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LQGParams:
+    """LQG: rho, the LQR weight on the effect-site state x4 (paper eq. 13); KI = 0 (no integral action)."""
+
+    rho: float = 1e13
+    KI: float = 0.0
+
+    def __post_init__(self):
+        _positive("rho", self.rho)
+        if self.KI:
+            raise ValueError("lqg has KI = 0; use kind 'ilqg' for integral action")
+
+
+@dataclasses.dataclass(frozen=True)
+class ILQGParams:
+    """ILQG: rho as LQG and the integral gain KI > 0 (paper Sec. 2.5)."""
+
+    rho: float = 1e13
+    KI: float = 10.0
+
+    def __post_init__(self):
+        _positive("rho", self.rho)
+        _positive("KI", self.KI)
+
+
+def _build_pid(params, Tu, Ty, V, u_max, basis, estimator):
+    from .design import pid_tuning
+    from .pid import PIDController
+
+    t = pid_tuning(basis, Tu)
+    return PIDController(t.Kp, t.Ki, t.Kd, t.Tf, basis.model.u_o, u_max, basis.anti_windup)
+
+
+def _build_lqg(params, Tu, Ty, V, u_max, basis, estimator):
+    """One LQGController for LQG and ILQG lanes (KI = 0 for LQG); estimator steady | filterpy."""
+    from .design import lqg_design
+    from .estimators import FilterpyKF, SteadyStateKF
+    from .lqg import LQGController
+
+    T_update = max(Tu, Ty)
+    ds = [lqg_design(basis, p.rho, p.KI, float(v), T_update) for p, v in zip(params, V)]
+    Kc = np.stack([d.Kc for d in ds])
+    KI = np.array([d.KI for d in ds])
+    if estimator == "steady":
+        est = SteadyStateKF(basis.model, np.stack([d.L for d in ds]))
+    elif estimator == "filterpy":
+        if len(ds) != 1:
+            raise ValueError("the filterpy estimator runs one lane")
+        est = FilterpyKF(basis.model, ds[0].W, ds[0].Rd, ds[0].P_prior)
+    else:
+        raise ValueError(f"estimator must be 'steady' or 'filterpy', not {estimator!r}")
+    return LQGController(basis.model, Kc, KI, est, u_max, basis.kf_input, basis.feedthrough, basis.anti_windup)
+
+
+def _label_lqg(name: str) -> Callable[[Any], str]:
+    def label(p) -> str:
+        s = f"{name} rho={p.rho:g}"
+        return s + (f" KI={p.KI:g}" if p.KI else "")
+    return label
+
+
+def _figure_lqg(name: str) -> Callable[[Any], str]:
+    def label(p) -> str:
+        s = f"{name} \u03c1={p.rho:.0e}".replace("e+", "e")
+        return s + (f", K_I={p.KI:g}" if p.KI else "")
+    return label
+
+
+PID = ControllerKind("pid", PIDParams, _build_pid, lambda p: "pid", kernel=True, order=0,
+                     figure_label=lambda p: "PID",
+                     help="PID tuned on the nominal model (paper Sec. 3.1)")
+LQG = ControllerKind("lqg", LQGParams, _build_lqg, _label_lqg("lqg"), cli_fields=("rho",), config_keys=("rho",),
+                     family="lqg", kernel=True, uses_estimator=True, order=1, figure_label=_figure_lqg("LQG"),
+                     help="LQG output feedback (paper Sec. 2.4)")
+ILQG = ControllerKind("ilqg", ILQGParams, _build_lqg, _label_lqg("ilqg"), cli_fields=("rho", "KI"),
+                      config_keys=("rho", "KI"), family="lqg", kernel=True, uses_estimator=True, order=2,
+                      figure_label=_figure_lqg("ILQG"),
+                      help="LQG with integral action (paper Sec. 2.5)")

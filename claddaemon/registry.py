@@ -1,0 +1,88 @@
+"""Components by name: controllers, pumps, monitors, transports and tick sinks.
+
+Every component kind is found through a Python entry-point group, the
+built-in ones exactly like a third party's (pyproject.toml,
+``[project.entry-points."claddaemon.controllers"]`` etc.):
+
+=========================  =====================================================
+group                      an entry point names ...
+=========================  =====================================================
+claddaemon.controllers     a ControllerKind (claddaemon.control.kinds)
+claddaemon.pumps           a factory (cfg, bed) -> Pump for a simulated bed
+claddaemon.monitors        a factory (cfg, bed) -> MarkerSource for a simulated bed
+claddaemon.transports      an async opener (cfg, stack, bed, clock, events) -> DeviceSet
+claddaemon.sinks           a factory (cfg, stack, ctx) -> TickSink or None
+=========================  =====================================================
+
+docs/architecture.md says how to add each.  An unknown name is a
+`RegistryError` that lists the known ones; a group with no entry point at
+all means the package metadata is missing (claddaemon not installed) and
+says so.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from typing import Any
+
+
+class RegistryError(LookupError):
+    """A component name that no installed package registers (the message lists the known ones)."""
+
+
+class Registry:
+    """The entry points of one group, loaded by name on first use."""
+
+    def __init__(self, group: str, what: str):
+        self.group = group
+        self.what = what
+        self._eps: dict[str, importlib.metadata.EntryPoint] | None = None
+        self._loaded: dict[str, Any] = {}
+
+    def _entry_points(self) -> dict[str, importlib.metadata.EntryPoint]:
+        if self._eps is None:
+            eps = {ep.name: ep for ep in importlib.metadata.entry_points(group=self.group)}
+            if not eps:
+                raise RegistryError(
+                    f"no {self.what} registered (entry-point group {self.group!r} is empty): the claddaemon "
+                    "package metadata is missing; install it (pip install . or pip install -e .)")
+            self._eps = eps
+        return self._eps
+
+    def names(self) -> tuple[str, ...]:
+        """The registered names, sorted."""
+        return tuple(sorted(self._entry_points()))
+
+    def get(self, name: str) -> Any:
+        """The object registered as `name` (loaded once)."""
+        if name in self._loaded:
+            return self._loaded[name]
+        eps = self._entry_points()
+        ep = eps.get(name)
+        if ep is None:
+            raise RegistryError(f"unknown {self.what} {name!r}; registered: {', '.join(sorted(eps))}")
+        obj = ep.load()
+        self._loaded[name] = obj
+        return obj
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._entry_points()
+
+    def refresh(self) -> None:
+        """Forget what was found (after installing a package or changing sys.path)."""
+        self._eps = None
+        self._loaded.clear()
+
+
+CONTROLLERS = Registry("claddaemon.controllers", "controller kind")
+PUMPS = Registry("claddaemon.pumps", "pump")
+MONITORS = Registry("claddaemon.monitors", "monitor")
+TRANSPORTS = Registry("claddaemon.transports", "transport")
+SINKS = Registry("claddaemon.sinks", "tick sink")
+ALL = (CONTROLLERS, PUMPS, MONITORS, TRANSPORTS, SINKS)
+
+
+def refresh() -> None:
+    """Forget every registry's entry points (tests that install a package on the fly)."""
+    for r in ALL:
+        r.refresh()
