@@ -74,7 +74,7 @@ def serial_exact(cfg: Config, tmp: Path) -> dict:
     from claddaemon import serial_transport
     from claddaemon.build import build_session
     from claddaemon.record import SessionRecord
-    from claddaemon.study.metrics import session_metrics
+    from claddaemon.metrics import session_metrics
 
     beds = []
 

@@ -25,7 +25,7 @@ from .loop.clock import Clock, parse_speed
 from .loop.daemon import ControlLoop
 from .registry import SINKS, TRANSPORTS, RegistryError
 from .sinks import SinkContext
-from .study.metrics import METRICS
+from .metrics import METRICS
 
 log = logging.getLogger("claddaemon")
 

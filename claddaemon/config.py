@@ -203,7 +203,7 @@ FAULT_KEYS = {"kind", "t_start", "t_end", "value"}
 
 
 def _fault(f, where) -> dict:
-    from sim_devices.bed import MONITOR_FAULTS, PUMP_FAULTS
+    from .devices import MONITOR_FAULTS, PUMP_FAULTS
 
     if not isinstance(f, dict):
         raise ConfigError(f"{where}: must be a table {{kind, t_start, t_end, value}}")

@@ -16,6 +16,15 @@ import numpy as np
 _BLOCK = 4096
 
 
+def measurement_variance(V: float, T_sample: float, noise_model: str = "continuous") -> float:
+    """Variance of one monitor sample for noise intensity V and sample period T (min)."""
+    if noise_model == "continuous":
+        return V / T_sample
+    if noise_model == "sampled":
+        return V
+    raise ValueError(f"noise_model must be 'continuous' or 'sampled', not {noise_model!r}")
+
+
 def _key(text: str) -> int:
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
 

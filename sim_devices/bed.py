@@ -17,15 +17,11 @@ import math
 
 import numpy as np
 
-from claddaemon.devices import DeviceTimeout, MarkerSample, PumpAlarm, PumpStatus
-from claddaemon.control.lqg_design import measurement_variance
+from claddaemon.devices import MONITOR_FAULTS, PUMP_FAULTS, DeviceTimeout, MarkerSample, PumpAlarm, PumpStatus
 from claddaemon.model import Patient, Plant
-from claddaemon.noise import NoiseStream
+from claddaemon.noise import NoiseStream, measurement_variance
 from claddaemon.scenario import Scenario
 from claddaemon.session import SessionPlan, Timing
-
-MONITOR_FAULTS = ("dropout", "frozen", "nan", "low_quality")
-PUMP_FAULTS = ("no_reply", "alarm", "mismatch")
 
 
 @dataclasses.dataclass

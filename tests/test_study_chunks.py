@@ -86,7 +86,7 @@ def test_a_study_that_would_not_fit_is_refused_up_front_with_the_estimate(tmp_pa
 
 @pytest.mark.parametrize("m", [1, 2, 7, 10, 7140])
 def test_row_medians_equal_numpys(m):
-    from claddaemon.study.metrics import _median_rows
+    from claddaemon.metrics import _median_rows
 
     rng = np.random.default_rng(m)
     a = rng.standard_normal((6, m)).round(1)  # ties included

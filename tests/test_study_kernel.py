@@ -159,7 +159,7 @@ def test_the_kernel_cache_is_written_where_numba_cache_dir_says(tmp_path):
 
 
 def test_the_fused_metrics_equal_the_numpy_metrics_on_the_same_traces(paper_group):
-    from claddaemon.study.metrics import lane_metrics
+    from claddaemon.metrics import lane_metrics
 
     lanes, (k, _) = paper_group
     ref = lane_metrics(k.plan.t, np.ascontiguousarray(k.y.T), k.plan.y_sp, np.ascontiguousarray(k.u.T),

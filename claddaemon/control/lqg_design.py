@@ -20,6 +20,7 @@ import numpy as np
 import scipy.linalg
 
 from ..model import LinearModel, zoh
+from ..noise import measurement_variance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,15 +86,6 @@ def process_noise_discrete(a: np.ndarray, w: np.ndarray, dt: float) -> np.ndarra
     phi = e[n:, n:].T
     qd = phi @ e[:n, n:]
     return 0.5 * (qd + qd.T)
-
-
-def measurement_variance(V: float, T_sample: float, noise_model: str = "continuous") -> float:
-    """Variance of one monitor sample for noise intensity V and sample period T (min)."""
-    if noise_model == "continuous":
-        return V / T_sample
-    if noise_model == "sampled":
-        return V
-    raise ValueError(f"noise_model must be 'continuous' or 'sampled', not {noise_model!r}")
 
 
 def kalman_steady(model: LinearModel, W: np.ndarray, V: float, T_update: float, noise_model: str = "continuous"):

@@ -16,8 +16,13 @@ SCHEMA_VERSION = 1
 
 __all__ = [
     "SCHEMA_VERSION", "DeviceError", "DeviceTimeout", "DeviceDisconnected", "PumpAlarm",
-    "MarkerSample", "PumpStatus", "MarkerSource", "Pump", "SimClock", "DeviceSet",
+    "MarkerSample", "PumpStatus", "MarkerSource", "Pump", "SimClock", "DeviceSet", "MONITOR_FAULTS", "PUMP_FAULTS",
 ]
+
+
+#: faults a simulated bed can inject ([sim] faults, sim_devices.bed.SimBed.inject)
+MONITOR_FAULTS = ("dropout", "frozen", "nan", "low_quality")
+PUMP_FAULTS = ("no_reply", "alarm", "mismatch")
 
 
 class DeviceError(Exception):

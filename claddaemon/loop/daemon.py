@@ -31,7 +31,7 @@ from ..safety.alarms import AlarmKind
 from ..safety.events import SupervisorEvent
 from ..safety.marker import MarkerValidator
 from ..safety.supervisor import Decision, SafetySupervisor
-from ..study.metrics import METRICS, session_metrics
+from ..metrics import METRICS, session_metrics
 from .clock import Clock
 from .tick import LoopEvent, TickRecord, TickSink
 

@@ -27,7 +27,7 @@ from ..model import NOMINAL, Patient
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing
 from .engine import Lane, LaneResults, default_engine, run_lanes
-from .metrics import METRICS
+from ..metrics import METRICS
 
 KEEP_PATIENTS = 1000  # cohort patients whose (averaged) traces feed the figures' bands and sample
 CHUNK_LANES = 1024  # lanes per chunk (about 60 MB per trace array at 7200 ticks)

@@ -23,11 +23,11 @@ import numpy as np
 from ..control.design import ControllerDesign, DesignBasis, build_controllers
 from ..model import Patient, Plant, pk_matrices, zoh, zoh_cached
 from ..noise import NoiseStream
-from ..control.lqg_design import measurement_variance
+from ..noise import measurement_variance
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing, control_step, saturate
 from . import kernel as _kernel
-from .metrics import METRICS, lane_metrics, session_metrics
+from ..metrics import METRICS, lane_metrics, session_metrics
 
 log = logging.getLogger(__name__)
 ENGINES = ("numba", "numpy")
