@@ -1,9 +1,13 @@
-"""The session schedule and the per-tick control step shared by study and daemon.
+"""The session schedule (shared by study and daemon) and the study's control step.
 
 `SessionPlan` turns a Scenario and a Timing into per-tick arrays (time,
-set point, induction flag).  `control_step` is the one implementation of a
-control tick; the vectorised study engine calls it for hundreds of lanes,
-the daemon for one.
+set point, induction flag); the daemon and the study engine both run from it.
+`control_step` is the study's tick for many lanes (the paper's saturation
+block, induction open loop).  The daemon's tick (claddaemon.loop.daemon) uses
+the same controllers but adds marker validation, the safety supervisor and
+the pump read-back; tests/test_daemon.py
+(test_embedded_lockstep_session_equals_study_session) holds the two equal to
+1e-9 on a lock-step session.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ is called (from the emulator thread) whenever the applied rate changes, with 0
 when the plunger stops.  The safe-mode watchdog counts seconds of the same
 clock (``now_min() * 60``) unless ``safe_clock_s`` is given.
 
-Behaviours of the real pump it models (shared/docs/PROTOCOLS.md): a RAT in
+Behaviours of the real pump it models (docs/protocols_ne1000.md): a RAT in
 other units while the plunger moves answers ``?NA`` and keeps the old rate;
 ``SAF n`` is accepted safe-framed in either mode and answered in the new
 mode's framing (safe for n > 0, basic for SAF 0); at power-on (start, and

@@ -1,9 +1,8 @@
 """BIS Vista "Vista Binary" serial protocol: the pure codec (no I/O, no clocks, no logging).
 
-Written from the facts in shared/docs/PROTOCOLS.md (BIS Vista section, corrected
-2026-12-15), checked against the structs and byte arrays of the public reader
-xeonfusion/VSCaptureBISV (LGPL: read for facts, no code taken); where the two disagree,
-docs/protocols_bisvista.md says which one this follows and why.
+Written from the facts in docs/protocols_bisvista.md, checked against the structs and byte
+arrays of the public reader xeonfusion/VSCaptureBISV (LGPL: read for facts, no code taken);
+where the two disagree, docs/protocols_bisvista.md says which one this follows and why.
 
 Packet (all integers little-endian)::
 

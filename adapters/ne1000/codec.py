@@ -5,9 +5,9 @@ pump's 4-digit number format, rate units (and the one unit pinned for an
 infusion), status and alarm characters, error replies mapped to typed
 exceptions, and streaming decoders that resynchronise on garbage.
 
-Implemented from the protocol facts in shared/docs/PROTOCOLS.md only; our own
-choices where those facts are silent are documented in
-docs/protocols_ne1000.md and marked "(our choice)" below.
+Implemented from the protocol facts written down in docs/protocols_ne1000.md
+(with their public sources); our own choices where those facts are silent are
+documented there too and marked "(our choice)" below.
 
 Units: pump rates in mL/min unless a name says otherwise (``*_mg_min``), the
 controller's rates in mg/min, volumes in mL, diameters in mm.
@@ -345,7 +345,7 @@ UNITS_FINEST_FIRST = tuple(sorted(RATE_UNITS, key=RATE_UNITS.get, reverse=True))
 def pinned_rate_units(u_max_ml_min: float) -> str:
     """The one RAT unit for a whole infusion whose range holds every rate in [0, u_max].
 
-    The pump refuses a unit change while it is running (PROTOCOLS.md, manual
+    The pump refuses a unit change while it is running (docs/protocols_ne1000.md, manual
     #1200-03 §5.4.1), so one unit must serve from the smallest rate to u_max.
     Every unit whose 4-digit range holds u_max (u_max x factor <= 9999) represents
     each rate whose value in the unit is >= 1 with <= 0.05 % rounding (1 in 2000 of the value);

@@ -140,7 +140,7 @@ def pid_tuning(basis: DesignBasis, Tu: float):
     """PID gains from our pidtune on the nominal linear model (Tu in min).
 
     The zero-order hold is in the loop as a delay T_u/2 and the derivative
-    filter T_f = 5 T_u is part of the design (docs/reproduction.md, ambiguity 6).
+    filter T_f = 5 T_u is part of the design (docs/reproduction.md, ambiguity 6d).
     """
     from .pidtune import pidtune
 

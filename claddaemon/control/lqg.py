@@ -123,7 +123,7 @@ class LQGController(Controller):
 
     def propagate(self, u, dt: float, integrate=True) -> None:
         u = np.asarray(u, dtype=float)
-        # the estimator's input (docs/reproduction.md, ambiguity 6): "applied" = the rate the
+        # the estimator's input (docs/reproduction.md, ambiguity 6c): "applied" = the rate the
         # pump delivered; "lqg" = the LQG block's own unsaturated output
         # u_c - K_I z (a self-contained LQG with the integral action and the
         # saturation outside it), the applied rate while not engaged.

@@ -2,12 +2,13 @@
 
 LQR: continuous-time gain K_C from (A, B, Q, R) with python-control.
 Kalman: the paper's filter is continuous-time with process noise intensity W
-and measurement noise intensity V (docs/reproduction.md, ambiguity 6).  Sampled at the
+and measurement noise intensity V (docs/reproduction.md, ambiguity 6b).  Sampled at the
 update interval T (min), the equivalent discrete filter has
   Q_d = integral_0^T e^{A s} W e^{A's} ds   (exact, Van Loan)
   R_d = V / T                                (white noise of intensity V seen through a T-sample)
 which is the reading used by default ("continuous"); R_d = V ("sampled") is
-the faster alternative docs/reproduction.md (ambiguity 6b) warns about.  The same R_d is the variance of
+the alternative reading (ambiguity 6a: it does not reproduce the
+paper's 5 s : 10 s PID inaccuracy ratio).  The same R_d is the variance of
 the simulated monitor noise (see claddaemon.noise).
 """
 
