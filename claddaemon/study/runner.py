@@ -72,7 +72,7 @@ class StudyResult:
 
 
 def _table_key(d: ControllerDesign, Tu_s: float, V: float) -> tuple:
-    return (d.kind, d.rho if d.rho is not None else "", d.KI if d.kind == "ilqg" else "", Tu_s, V)
+    return (d.kind, d.rho if d.rho is not None else "", d.KI if d.KI else "", Tu_s, V)
 
 
 def run_study(patients: list[Patient], designs: list[ControllerDesign], Tus_s: list[float], Vs: list[float],
@@ -88,6 +88,8 @@ def run_study(patients: list[Patient], designs: list[ControllerDesign], Tus_s: l
     A run that would not fit in memory_limit bytes (default: 80 % of the available memory) is
     refused up front with ValueError.  progress(fraction_done, label) is called during the run.
     """
+    if engine is None and any(not d.spec.kernel for d in designs):
+        engine = "numpy"  # a controller kind without a compiled kernel runs on the reference engine
     engine = engine or default_engine()
     configs = [(d, V) for d in designs for V in Vs]
     timings = [Timing(Tu, Ty_s, Vs[0]) for Tu in Tus_s]
