@@ -1,7 +1,7 @@
 """Paper study simulation (20 rows x 45 patients x 600 min): the numba kernel and the numpy
 reference engine side by side in one run, and single 45-patient configurations.
 
-Simulation time only (no metrics, no noise generation): wall and thread CPU time of the engines
+Simulation time only (no metrics, no noise generation; the kernel's fused metrics switched off): wall and thread CPU time of the engines
 (the CPU figure is the robust one on a shared machine).
 Prints one line per engine and configuration, then
 `study_sim_seconds_<engine>=<s> ... ns_per_patient_step=<ns>`.
@@ -19,7 +19,24 @@ from claddaemon.scenario import PAPER
 from claddaemon.session import Timing
 from claddaemon.study import kernel
 from claddaemon.study.engine import Lane, run_lanes
-from claddaemon.study.runner import run_study
+
+
+class _Sim:
+    def __init__(self, groups):
+        self.sim_seconds = sum(g.sim_seconds for g in groups)
+        self.sim_cpu_seconds = sum(g.sim_cpu_seconds for g in groups)
+        self.patient_steps = sum(g.patient_steps for g in groups)
+
+
+def sim_only(pats, eng):
+    """The paper grid per T_u, simulation only (the kernel's fused metrics off; the numpy engine's
+    metrics are outside its timed loop anyway)."""
+    groups = []
+    for Tu in (5.0, 10.0):
+        lanes = [Lane(p, d, V) for d in PAPER_DESIGNS for V in (1e-6, 1e-4) for p in pats]
+        groups.append(run_lanes(lanes, PAPER, Timing(Tu, None, 1e-6), 0, traces=False, engine=eng,
+                                metrics=eng == "numpy"))
+    return _Sim(groups)
 
 
 def main():
@@ -37,8 +54,7 @@ def main():
     best = {}
     for i in range(a.repeat):
         for eng in engines:  # interleaved, so that load on the machine hits both alike
-            res = run_study(pats, list(PAPER_DESIGNS), [5.0, 10.0], [1e-6, 1e-4], PAPER, seed=0, traces=False,
-                            engine=eng)
+            res = sim_only(pats, eng)
             print(f"run {i} {eng}: paper study simulation {res.sim_seconds:.3f} s wall, {res.sim_cpu_seconds:.3f} s CPU")
             if eng not in best or res.sim_seconds < best[eng].sim_seconds:
                 best[eng] = res
@@ -51,7 +67,7 @@ def main():
         line = []
         for eng in engines:
             rs = [run_lanes([Lane(p, d, 1e-4) for p in pats], PAPER, Timing(5.0, None, 1e-4), 0, traces=False,
-                            engine=eng) for _ in range(a.repeat)]
+                            engine=eng, metrics=eng == "numpy") for _ in range(a.repeat)]
             t, c = min(r.sim_seconds for r in rs), min(r.sim_cpu_seconds for r in rs)
             line.append(f"{eng} {1e9 * t / (len(pats) * 7200):.1f} wall / {1e9 * c / (len(pats) * 7200):.1f} CPU")
         print(f"single config {d.label:<22} 45 patients, T_u 5 s, V 1e-4: ns per patient-step: " + ", ".join(line))

@@ -166,3 +166,11 @@ def test_the_fused_metrics_equal_the_numpy_metrics_on_the_same_traces(paper_grou
                        ~k.plan.induction)
     for m in ref:
         np.testing.assert_allclose(k.metrics[m], ref[m], rtol=1e-12, atol=1e-13, err_msg=m)
+
+
+def test_simulation_alone_gives_the_same_traces_without_metrics():
+    lanes = [Lane(p, d, 1e-4) for d in PAPER_DESIGNS[:3] for p in PATS[:3]]
+    sc = PAPER.replace(duration_min=30.0)
+    a = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 1, engine="numba")
+    b = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 1, engine="numba", metrics=False)
+    assert b.metrics == {} and np.array_equal(a.y, b.y) and np.array_equal(a.u, b.u)

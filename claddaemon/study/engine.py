@@ -92,10 +92,11 @@ def patient_noise(patients: list[Patient], plan: SessionPlan, seed: int) -> np.n
 
 def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int = 0,
               basis: DesignBasis | None = None, traces: bool = True, estimator: str = "steady",
-              progress=None, engine: str | None = None) -> LaneResults:
+              progress=None, engine: str | None = None, metrics: bool = True) -> LaneResults:
     """Simulate all lanes (same timing) through the scenario.
 
-    engine: "numba" | "numpy" | None (default_engine()).  progress(fraction) is
+    engine: "numba" | "numpy" | None (default_engine()).  metrics=False (numba engine): no session
+    metrics, the simulation alone (benchmarks/bench_study.py).  progress(fraction) is
     called about 20 times during the run if given (numpy engine; the kernel
     reports once per family).
     """
@@ -113,7 +114,7 @@ def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int =
             raise ValueError("engine 'numba' needs numba (pip install numba); use engine 'numpy'")
         if estimator != "steady":
             raise ValueError(f"the numba engine runs the steady-state estimator, not {estimator!r}; use engine 'numpy'")
-        return _run_kernel(lanes, scenario, timing, seed, basis, traces, progress)
+        return _run_kernel(lanes, scenario, timing, seed, basis, traces, progress, metrics)
     plan = SessionPlan(scenario, timing)
     n = len(lanes)
     plant = Plant([ln.patient for ln in lanes])
@@ -175,7 +176,7 @@ _N_STEPS_ARG = 18  # position of n_steps in the kernels' arguments
 
 
 def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis,
-                traces, progress=None) -> LaneResults:
+                traces, progress=None, want_metrics: bool = True) -> LaneResults:
     """run_lanes on the compiled kernels: same controllers, noise, plan.
 
     traces: True (every lane's y, u, y_true), False (none) or an array of lane indices whose
@@ -230,7 +231,7 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     # metrics in the kernel: the window must be the closed-loop suffix k0.. (as every plan has)
     w = ~plan.induction
     k0 = plan.first_closed
-    fused = k0 < T and bool(np.all(w[k0:])) and not np.any(w[:k0])
+    fused = want_metrics and k0 < T and bool(np.all(w[k0:])) and not np.any(w[:k0])
     th = plan.t[k0:] / 60.0
     thc = th - th.mean() if fused else np.zeros(0)
     M = np.empty((n, len(METRICS)) if fused else (0, len(METRICS)))
@@ -269,6 +270,8 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
             progress((gi + 1) / len(groups))
     if fused:
         metrics = {k: M[:, i].copy() for i, k in enumerate(METRICS)}
+    elif not want_metrics:
+        metrics = {}
     else:
         if stored.size < n:
             raise ValueError("this scenario's metric window is not the closed-loop suffix; keep all traces")
