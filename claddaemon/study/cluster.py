@@ -33,7 +33,7 @@ class DaskScheduler:
     """Runs study chunks on a dask.distributed cluster; use as a context manager."""
 
     def __init__(self, address: str | None = None, workers: int | None = None, processes: bool = True,
-                 timeout_s: float = 30.0):
+                 timeout_s: float = 10.0):
         d = _distributed()
         if (address is None) == (workers is None):
             raise ValueError("give either a scheduler address or a number of local workers")

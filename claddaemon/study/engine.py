@@ -281,15 +281,3 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     return LaneResults(lanes, timing, plan, metrics, Y[S].T if stored.size else None,
                        YT[S].T if (want_yt and traces is True) else None, U[S].T if stored.size else None, None,
                        sim_s, sim_c, stored=None if traces is True else stored)
-
-
-def _kernel_metrics(plan: SessionPlan, y: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
-    """metrics.lane_metrics, fused per lane in the kernel (the window is the closed-loop suffix)."""
-    w = ~plan.induction
-    k0 = plan.first_closed
-    if not (np.all(w[k0:]) and not np.any(w[:k0])) or k0 >= plan.n_ticks:
-        return lane_metrics(plan.t, y, plan.y_sp, u, w)
-    th = plan.t[w] / 60.0
-    out = np.empty((y.shape[0], len(METRICS)))
-    _kernel.metrics_kernel(y, u, np.ascontiguousarray(plan.y_sp, dtype=float), k0, th - th.mean(), out)
-    return {k: out[:, i].copy() for i, k in enumerate(METRICS)}

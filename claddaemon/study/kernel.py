@@ -10,8 +10,8 @@ derivative (control.pid) and LQG/ILQG with the steady-state Kalman filter
 All parameters are taken from the very controller objects the numpy engine
 builds (control.design.build_controllers), so designs cannot drift apart.
 
-The session metrics (metrics.lane_metrics) are fused too (metrics_kernel: one lane's trace at a
-time, in cache).  Lanes are independent: each lane runs all its steps with its state in
+The session metrics (metrics.lane_metrics) are fused too (_metrics_row, called for each lane as
+it finishes, on its trace while it is in cache).  Lanes are independent: each lane runs all its steps with its state in
 registers, and writes its marker y and applied rate u lanes-first (lane, tick)
 for the metrics.  The result of a lane therefore does not depend on which other
 lanes share its chunk (a chunk, a dask task, or a single-session rerun give
@@ -425,13 +425,3 @@ def _metrics_row(y, u, ysp, k0, thc, pe, ape, out, ln):
     out[ln, 5] = _median_inplace(pe)
     out[ln, 6] = (sat - sa / m * st) / s2
     out[ln, 7] = 100.0 * band / m
-
-
-@njit(cache=True, nogil=True)
-def metrics_kernel(Y, U, ysp, k0, thc, out):
-    """_metrics_row for every lane of Y, U (n, ticks) into out (n, 8)."""
-    m = Y.shape[1] - k0
-    pe = np.empty(m)
-    ape = np.empty(m)
-    for ln in range(Y.shape[0]):
-        _metrics_row(Y[ln], U[ln], ysp, k0, thc, pe, ape, out, ln)
