@@ -41,7 +41,14 @@ class Registry:
 
     def _entry_points(self) -> dict[str, importlib.metadata.EntryPoint]:
         if self._eps is None:
-            eps = {ep.name: ep for ep in importlib.metadata.entry_points(group=self.group)}
+            # every distribution on sys.path, not importlib.metadata.entry_points(): that one keeps only
+            # the first distribution of a name, and a stale claddaemon.egg-info in a source checkout
+            # (on sys.path first) would hide the installed package's entry points
+            eps: dict[str, importlib.metadata.EntryPoint] = {}
+            for dist in importlib.metadata.distributions():
+                for ep in dist.entry_points:
+                    if ep.group == self.group:
+                        eps.setdefault(ep.name, ep)
             if not eps:
                 raise RegistryError(
                     f"no {self.what} registered (entry-point group {self.group!r} is empty): the claddaemon "

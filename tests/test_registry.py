@@ -186,3 +186,20 @@ def test_a_plugin_controller_and_pump_run_a_session_and_a_study(plugin):
                        timeout=120, env={**__import__("os").environ, "PYTHONPATH": env_path})
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["design"] == "pctl Kp=200"
+
+
+def test_a_stale_egg_info_first_on_sys_path_does_not_hide_the_built_ins(tmp_path, monkeypatch):
+    """A source checkout's old claddaemon.egg-info (no entry points) ahead of the installed package."""
+    egg = tmp_path / "claddaemon.egg-info"
+    egg.mkdir()
+    (egg / "PKG-INFO").write_text("Metadata-Version: 2.1\nName: claddaemon\nVersion: 0.0.1\n")
+    (egg / "entry_points.txt").write_text("[console_scripts]\ncladdaemon = claddaemon.cli:main\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    registry.refresh()
+    try:
+        assert importlib.metadata.distribution("claddaemon").version == "0.0.1"  # the stale one is found first
+        assert controller_kinds()[:3] == ("pid", "lqg", "ilqg")
+        assert "embedded" in registry.TRANSPORTS.names()
+    finally:
+        monkeypatch.undo()
+        registry.refresh()
