@@ -133,8 +133,9 @@ def _cfg(controller, **transport):
 
 def test_the_built_in_kinds_are_registered_like_a_third_partys():
     assert controller_kinds()[:3] == ("pid", "lqg", "ilqg")
-    eps = {ep.name: ep.value for ep in importlib.metadata.entry_points(group="claddaemon.controllers")}
-    assert eps["pid"] == "claddaemon.control.kinds:PID"
+    eps = {ep.name: ep.value for d in importlib.metadata.distributions() for ep in d.entry_points
+           if ep.group == "claddaemon.controllers"}
+    assert eps["pid"] == "claddaemon.control.kinds:PID"  # declared in pyproject.toml, like a plug-in's
     assert {"embedded", "zenoh", "serial"} <= set(registry.TRANSPORTS.names())
     assert {"record", "telemetry", "status"} <= set(registry.SINKS.names())
 
