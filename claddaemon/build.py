@@ -76,10 +76,13 @@ def basis_model(cfg: Config, scenario: Scenario):
 
 
 def build_safety(cfg: Config, timing: Timing, u_max: float, model):
-    """The supervisor and marker validator from [safety] (claddaemon.safety.SafetyConfig fields)."""
+    """The supervisor and marker validator from [safety] (claddaemon.safety.SafetyConfig fields); the
+    dose and time-at-u_max limits default to daemon_default_limits() (set a key to "none" to turn it off)."""
     from .safety import MarkerValidator, SafetyConfig, SafetySupervisor
+    from .safety.config import daemon_default_limits
 
-    d = {"marker_period_min": timing.Ty, "on_exit": cfg.pump.on_exit, **cfg.safety}
+    d = {"marker_period_min": timing.Ty, "on_exit": cfg.pump.on_exit,
+         **daemon_default_limits(u_max, cfg.session.duration_min), **cfg.safety}
     try:
         sc = SafetyConfig.from_dict(d)
     except (TypeError, ValueError) as e:

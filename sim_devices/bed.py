@@ -31,7 +31,7 @@ class Fault:
     kind: str
     t_start: float = 0.0
     t_end: float = math.inf
-    value: float | None = None  # low_quality: quality %; mismatch: rate factor; alarm: code
+    value: float | None = None  # low_quality: quality %; bias: added to y; mismatch: rate factor; alarm: code
 
     def active(self, t: float) -> bool:
         return self.t_start <= t < self.t_end
@@ -107,6 +107,8 @@ class SimBed:
                 y = self._last_value
             elif f.kind == "nan":
                 y, status = math.nan, "invalid"
+            elif f.kind == "bias":  # a wrong but plausible marker (value added; default -0.5: reads awake)
+                y += -0.5 if f.value is None else float(f.value)
             elif f.kind == "low_quality":
                 quality = 20.0 if f.value is None else f.value
         if status == "ok":

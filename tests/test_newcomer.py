@@ -127,7 +127,8 @@ def test_example_config_has_every_key_and_shows_the_safety_defaults():
     for section, cls in SECTIONS.items():
         missing = {f.name for f in dataclasses.fields(cls)} - set(data.get(section, {}))
         assert not missing, f"[{section}] lacks {sorted(missing)}"
-    derived = {"marker_period_min", "on_exit"}  # from [session] Ty_s and [pump] on_exit unless set
+    # from [session] Ty_s and [pump] on_exit, and the dose / time-at-u_max limits from u_max, unless set
+    derived = {"marker_period_min", "on_exit", "dose_per_hour", "dose_per_session", "max_min_at_umax"}
     safety = data["safety"]
     for f in dataclasses.fields(SafetyConfig):
         if f.name in derived:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from claddaemon.cli import main
@@ -155,3 +156,28 @@ def test_systemd_unit_restarts_only_what_resumes():
     ended = {app.EXIT_CONFIG, app.EXIT_INTERRUPTED, app.EXIT_OVERRUN, app.EXIT_SUMMARY}
     assert keys["Restart"] == "on-failure" and prevent == ended and app.EXIT_DEVICE not in prevent
     assert keys["UMask"] == "0077"
+
+
+def test_default_limits_stop_a_fake_marker_driving_the_pump_to_u_max(tmp_path):
+    """A plausible but wrong marker (reads 0.6 too light from t = 30 min): the loop drives the pump to
+    u_max; the default limits cap it within 5 min with an alarm and the rolling-hour limit then stops it."""
+    from claddaemon.safety.config import DEFAULT_HOUR_UMAX_MIN, DEFAULT_MAX_MIN_AT_UMAX
+
+    db = tmp_path / "r.db"
+    cfg = _toml(tmp_path, '[[sim.faults]]\nkind = "bias"\nt_start = 30.0\nvalue = -0.6\n')
+    assert main(["--sim", "-q", "--speed", "max", "--duration", "150", "--record", str(db)] + cfg) == 0
+    with SessionRecord(db, readonly=True) as r:
+        [s] = r.sessions()
+        a = r.tick_arrays(s.id)
+        alarms = r.alarms(s.id)
+    u_max = float(np.max(a["u"]))
+    first = {}
+    for e in alarms:
+        first.setdefault(e["kind"], e["t_min"])
+    at = a["t_min"][np.flatnonzero(a["u"] >= u_max * (1 - 1e-9))]
+    assert at.size and at[0] >= 30.0  # the attack drove it to u_max
+    assert first["alarm_umax_time_limit"] <= at[0] + DEFAULT_MAX_MIN_AT_UMAX + 1.0  # (a tick below u_max restarts the count)
+    assert first["alarm_dose_hour_limit"] <= 30.0 + 60.0
+    hour = np.convolve(a["u"] * 5 / 60, np.ones(720))[: len(a["u"])]
+    assert hour.max() <= DEFAULT_HOUR_UMAX_MIN * u_max * (1 + 1e-9)
+    assert a["u"][-1] < 0.5 * u_max  # held down to what the hour allows

@@ -21,7 +21,7 @@ __all__ = [
 
 
 #: faults a simulated bed can inject ([sim] faults, sim_devices.bed.SimBed.inject)
-MONITOR_FAULTS = ("dropout", "frozen", "nan", "low_quality")
+MONITOR_FAULTS = ("dropout", "frozen", "nan", "low_quality", "bias")
 PUMP_FAULTS = ("no_reply", "alarm", "mismatch")
 
 

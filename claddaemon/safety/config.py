@@ -11,6 +11,25 @@ import math
 from typing import Any
 
 FALLBACK_POLICIES = ("feedforward", "stop")
+
+#: The daemon's default limits, measured on the paper's own study (benchmarks/safe_limits.py: 5 designs x
+#: T_u {5, 10} s x V {1e-6, 1e-4} x the 44-patient cohort + nominal, 900 sessions of 600 min), in "minutes at
+#: u_max" so that they scale with the patient (u_max = 1 mg/kg/min x weight, paper Sec. 3.1).  Largest use by any
+#: paper session -> default (margin): rolling-hour dose 9.36 -> 12 min at u_max (1.28 x; 12 mg/kg/h, the top of
+#: the clinical propofol maintenance range); session dose 7.47 -> 10 min at u_max per hour of the session (1.34 x);
+#: continuous closed-loop time at u_max 1.83 -> 5 min (2.7 x).  No step limit: the paper's default LQG/ILQG
+#: designs (rho = 1e13) move 0 <-> u_max in one tick (131 mg/min for the 131-kg patient), so any max_step below
+#: u_max would bind them.  docs/safety.md, "Default limits".
+DEFAULT_HOUR_UMAX_MIN = 12.0
+DEFAULT_SESSION_UMAX_MIN_PER_H = 10.0
+DEFAULT_MAX_MIN_AT_UMAX = 5.0
+
+
+def daemon_default_limits(u_max: float, duration_min: float) -> dict[str, float]:
+    """[safety] defaults for a daemon session: u_max in mg/min, the planned duration in min."""
+    return {"dose_per_hour": DEFAULT_HOUR_UMAX_MIN * u_max,
+            "dose_per_session": DEFAULT_SESSION_UMAX_MIN_PER_H * u_max * max(duration_min, 60.0) / 60.0,
+            "max_min_at_umax": DEFAULT_MAX_MIN_AT_UMAX}
 EXIT_POLICIES = ("stop", "hold")
 
 
