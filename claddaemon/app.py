@@ -82,6 +82,8 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
         loop_ = ControlLoop(s, devices, sup, validator, clock, sinks, commands=cfg.sim.commands)
         device_events.loop = loop_
         start_k = _resume_loop(loop_, resume, history, overridden) if resume is not None else 0
+        if resume is not None:  # a device that restarted while the daemon was down shows as less volume
+            loop_.volume_last = _last_volume_ml(record, resume.id)
         if cfg.transport.ctl_listen:  # operator commands (claddaemon ctl) over zenoh
             from .ctl_server import open_ctl_server
 
@@ -289,6 +291,17 @@ def _session_to_resume(record, new_session: bool):
     raise ConfigError(f"{record.path}: session {last.id} (patient {last.patient}) ended at {when} ({last.status}, "
                       f"{why}) and is never resumed or restarted; to start a new session on this record pass "
                       "--new-session (or use a new --record file)")
+
+
+def _last_volume_ml(record, session_id: int) -> float | None:
+    """The pump's delivered volume (mL) at the session's last recorded read-back, or None."""
+    import re
+
+    rx = record.conn.execute(
+        "SELECT payload FROM device_messages WHERE session_id = ? AND device = 'pump' AND direction = 'rx' "
+        "AND kind = 'status' ORDER BY id DESC LIMIT 1", (int(session_id),)).fetchone()
+    m = re.search(r"volume_ml=([-+0-9.eE]+|nan|inf)", str(rx[0])) if rx else None
+    return float(m.group(1)) if m else None
 
 
 def _delivered_mg(loop_, cfg) -> float | None:

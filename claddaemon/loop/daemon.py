@@ -122,6 +122,7 @@ class ControlLoop:
         self._started = False
         self._running = False
         self._ticks_this_run = 0
+        self.volume_last: float | None = None  # the pump's delivered volume at the last read-back (mL)
         self.link_event_every = 12  # ticks: at most one "link_refused" event per counter this often
         self._link_seen: dict[str, int] = {}
         self._link_event_k: dict[str, int] = {}
@@ -405,6 +406,26 @@ class ControlLoop:
         self._link_event_k[key] = self.k
         return True
 
+    def _check_volume(self, t: float, st: PumpStatus) -> None:
+        """The pump's delivered volume never goes back within a session: if it does, the pump (or the
+        simulated bed: a restarted claddaemon-sim starts its patient again from t = 0) restarted under
+        the session.  Closed loop would now act on another patient's marker: hold the last rate in
+        manual with a high-priority alarm until the operator has checked the devices."""
+        v = st.volume_ml
+        if not math.isfinite(v):
+            return
+        last, self.volume_last = self.volume_last, v
+        if last is None or v >= last - 1e-6:
+            return
+        self.event(t, "ALARM_HIGH", "device_restarted",
+                   f"the pump's delivered volume went back from {last:.4g} to {v:.4g} mL: the pump or the "
+                   "simulated bed restarted under this session (its time went backwards); holding the last rate "
+                   "in manual: check the devices, then 'claddaemon ctl mode auto' or stop",
+                   {"volume_before_ml": last, "volume_now_ml": v})
+        ok, why = self.sup.command(t, "mode", "manual")
+        self.event(t, "INFO" if ok else "WARN", "operator_command", f"mode manual from safety: {why}",
+                   {"kind": "mode", "value": "manual", "accepted": ok, "reason": why, "source": "safety"})
+
     async def _command_pump(self, t: float, u: float) -> None:
         """Command u (mg/min); pump_ok for the next tick = acknowledged and read back within tolerance."""
         if self._msg_sinks:
@@ -425,6 +446,7 @@ class ControlLoop:
             self.event(t, "WARN", "pump_no_ack", f"pump did not take {u:.4g} mg/min: {e}")
             return
         self.last_status = st
+        self._check_volume(t, st)
         if self._msg_sinks:
             self._message(t, "pump", "rx", "status",
                           f"rate={st.rate!r} running={st.running} volume_ml={st.volume_ml!r} alarm={st.alarm}")
