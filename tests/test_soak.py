@@ -1,8 +1,8 @@
 """Soak and hazard integration tests: the daemon with simulated devices, checked from the session record.
 
-The short soak runs benchmarks/soak.py's functions (3 seeded 2-h sessions, one over zenoh, with faults of every
-kind, operator commands and SIGKILL/restart) and asserts zero violations.  The focused tests below inject one
-hazard each, with the expected response derived by hand from the code (docs/safety.md, "Integration and soak
+The short soak runs claddaemon.soak's functions (benchmarks/soak.py is its command line: 3 seeded 2-h sessions,
+one over zenoh, with faults of every kind, operator commands and SIGKILL/restart) and asserts zero violations.
+The focused tests below inject one hazard each, with the expected response derived by hand from the code (docs/safety.md, "Integration and soak
 tests"), where the soak's random mix is too coarse.  Three of them were written as failing tests for defects
 the soak found (ILQG re-engagement, pump alarm handling, pump fault across a restart); they pass since the fixes.
 """
@@ -23,12 +23,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import soak  # noqa: E402
+from claddaemon import app, soak
+from claddaemon.config import Config
+from claddaemon.record import SessionRecord
 
-from claddaemon import app  # noqa: E402
-from claddaemon.config import Config  # noqa: E402
-from claddaemon.record import SessionRecord  # noqa: E402
+SOAK_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
 
 TU = 5.0 / 60.0
 
@@ -92,7 +91,7 @@ def test_short_soak_has_no_violations_and_injects_every_fault_kind(tmp_path):
 
 
 def test_soak_script_last_line_and_exit_status(tmp_path):
-    p = subprocess.run([sys.executable, str(Path(soak.__file__)), "--sessions", "1", "--hours", "1", "--seed", "9",
+    p = subprocess.run([sys.executable, str(SOAK_SCRIPT), "--sessions", "1", "--hours", "1", "--seed", "9",
                         "--jobs", "1", "--zenoh-every", "0", "--controllers", "pid,lqg"], capture_output=True,
                        text=True, timeout=300)
     last = p.stdout.rstrip().splitlines()[-1]
