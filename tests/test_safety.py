@@ -29,7 +29,6 @@ from claddaemon.safety import (
     Priority,
     SafetyConfig,
     SafetySupervisor,
-    limit_rate,
     limit_rate_scalar,
 )
 
@@ -124,28 +123,21 @@ def mode_events(d) -> list[tuple[str, str]]:
     ],
 )
 def test_limit_rate_table(u_c, u_prev, max_step, dose_room, dt, expected):
-    u = limit_rate(u_c, U_MAX, u_prev=u_prev, max_step=max_step, dose_room=dose_room, dt=dt)
-    assert float(u) == pytest.approx(expected)
-    assert limit_rate_scalar(u_c, U_MAX, u_prev, max_step, dose_room, dt) == float(u)
+    assert limit_rate_scalar(u_c, U_MAX, u_prev, max_step, dose_room, dt) == pytest.approx(expected)
 
 
 @pytest.mark.parametrize("u_max, expected", [(math.nan, 0.0), (-1.0, 0.0), (0.0, 0.0), (10.0, 10.0)])
 def test_limit_rate_bad_u_max_fails_safe(u_max, expected):
-    assert float(limit_rate(50.0, u_max)) == expected
     assert limit_rate_scalar(50.0, u_max) == expected
 
 
-def test_limit_rate_shapes_and_purity():
-    u_c = np.array([10.0, np.nan, 200.0])
-    keep = u_c.copy()
-    out = limit_rate(u_c, U_MAX, u_prev=np.array([1.0, 2.0, 3.0]))
-    assert out.shape == (3,)
-    np.testing.assert_allclose(out, [10.0, 2.0, U_MAX])
-    np.testing.assert_array_equal(np.isnan(u_c), np.isnan(keep))  # input untouched
-    assert limit_rate(np.array([5.0]), U_MAX).shape == (1,)
-    # per-lane u_max and dose room broadcast
-    out = limit_rate(np.full(3, 50.0), np.array([10.0, 60.0, 80.0]), dose_room=np.array([np.inf, 1.0, 0.0]), dt=0.1)
-    np.testing.assert_allclose(out, [10.0, 10.0, 0.0])
+def test_limit_rate_per_lane_values():
+    """What were the vectorised cases, one lane at a time: held NaN, clamp, per-lane u_max and dose room."""
+    assert [limit_rate_scalar(u, U_MAX, u_prev=p) for u, p in zip([10.0, math.nan, 200.0], [1.0, 2.0, 3.0])] \
+        == pytest.approx([10.0, 2.0, U_MAX])
+    out = [limit_rate_scalar(50.0, hi, dose_room=room, dt=0.1) for hi, room in zip([10.0, 60.0, 80.0], [math.inf, 1.0, 0.0])]
+    assert out == pytest.approx([10.0, 10.0, 0.0])
+    assert isinstance(limit_rate_scalar(np.float64(5.0), U_MAX), float)
 
 
 @pytest.mark.parametrize(
@@ -160,34 +152,7 @@ def test_limit_rate_shapes_and_purity():
 )
 def test_limit_rate_errors(kw, match):
     with pytest.raises(ValueError, match=match):
-        limit_rate(1.0, U_MAX, **kw)
-    with pytest.raises(ValueError, match=match):
         limit_rate_scalar(1.0, U_MAX, **kw)
-
-
-def test_limit_rate_vectorised_matches_lanes():
-    rng = np.random.default_rng(1)
-    n = 257
-    u_c = rng.normal(40, 60, n)
-    u_c[rng.random(n) < 0.1] = np.nan
-    u_c[rng.random(n) < 0.05] = np.inf
-    u_prev = rng.uniform(0, U_MAX, n)
-    room = rng.uniform(-1, 10, n)
-    step = rng.uniform(0, 10, n)
-    vec = limit_rate(u_c, U_MAX, u_prev, step, room, 0.1)
-    lanes = [float(limit_rate(u_c[i], U_MAX, u_prev[i], step[i], room[i], 0.1)) for i in range(n)]
-    np.testing.assert_array_equal(vec, lanes)
-    scalar = [limit_rate_scalar(u_c[i], U_MAX, u_prev[i], step[i], room[i], 0.1) for i in range(n)]
-    np.testing.assert_array_equal(vec, scalar)
-
-
-def test_limit_rate_fast_for_many_lanes():
-    rng = np.random.default_rng(2)
-    u_c, u_prev, room = rng.normal(40, 50, 1000), rng.uniform(0, 80, 1000), rng.uniform(0, 10, 1000)
-    t0 = time.perf_counter()
-    for _ in range(1000):  # 1000 ticks of 1000 patients
-        u_prev = limit_rate(u_c, U_MAX, u_prev, 2.0, room, DT)
-    assert time.perf_counter() - t0 < 2.0
 
 
 lanes = st.integers(1, 40)
@@ -205,8 +170,7 @@ def test_limit_rate_property(data, n, max_step, dt):
     u_c = data.draw(hnp.arrays(float, n, elements=anyf))
     u_prev = data.draw(hnp.arrays(float, n, elements=st.floats(0, U_MAX)))
     room = data.draw(hnp.arrays(float, n, elements=st.floats(-10, 1e3)))
-    u = limit_rate(u_c, U_MAX, u_prev, max_step, room, dt)
-    assert u.shape == (n,)
+    u = np.array([limit_rate_scalar(u_c[i], U_MAX, u_prev[i], max_step, room[i], dt) for i in range(n)])
     assert np.all(np.isfinite(u))
     assert np.all((u >= 0) & (u <= U_MAX))
     assert np.all(u * dt <= np.maximum(room, 0) * (1 + 1e-12) + 1e-12)
@@ -215,10 +179,10 @@ def test_limit_rate_property(data, n, max_step, dt):
         # step limit holds unless a hard limit forced a larger decrease (then u is at that limit)
         ok = (np.abs(u - u_prev) <= max_step * (1 + 1e-12) + 1e-12) | ((u < u_prev) & np.isclose(u, hard))
         assert np.all(ok)
-    # the scalar twin used by the supervisor agrees lane by lane
+    # without a previous rate a non-finite request is 0, a finite one only clamped
     for i in range(n):
-        assert limit_rate_scalar(u_c[i], U_MAX, u_prev[i], max_step, room[i], dt) == u[i]
-    assert float(limit_rate(u_c[0], U_MAX)) == limit_rate_scalar(u_c[0], U_MAX)
+        expect = min(max(u_c[i], 0.0), U_MAX) if math.isfinite(u_c[i]) else 0.0
+        assert limit_rate_scalar(u_c[i], U_MAX) == expect
     # non-finite requests hold the previous rate (within the hard limits)
     bad = ~np.isfinite(u_c)
     np.testing.assert_allclose(u[bad], np.minimum(u_prev[bad], hard[bad]))

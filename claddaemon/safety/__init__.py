@@ -6,7 +6,7 @@ points dimensionless in [0, 1].  See docs/safety.md for the hazard table.
 
 from .alarms import ALARM_SPECS, Alarm, AlarmKind, AlarmManager, Priority
 from .config import SafetyConfig
-from .limits import limit_rate, limit_rate_scalar
+from .limits import limit_rate_scalar
 from .marker import MarkerCondition, MarkerValidator, MarkerVerdict
 from .events import AlarmEvent, ModeChange, SupervisorEvent
 from .supervisor import AUTOMATIC, Decision, Mode, SafetySupervisor, TickContext
@@ -29,6 +29,5 @@ __all__ = [
     "SafetySupervisor",
     "SupervisorEvent",
     "TickContext",
-    "limit_rate",
     "limit_rate_scalar",
 ]

@@ -1,28 +1,24 @@
-"""Vectorised infusion-rate limiting (pure functions, no Python loop over lanes).
+"""Infusion-rate limiting (a pure function of Python floats).
 
-Units: rates in mg/min, doses in mg, dt in min.  Every argument may be a
-scalar or an array that broadcasts against u_c (lanes of shape (n,), n >= 1).
+Units: rates in mg/min, doses in mg, dt in min.
 """
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
-from numpy.typing import ArrayLike
 
+def limit_rate_scalar(
+    u_c: float,
+    u_max: float,
+    u_prev: float | None = None,
+    max_step: float | None = None,
+    dose_room: float | None = None,
+    dt: float | None = None,
+) -> float:
+    """Limit a requested rate u_c (mg/min) to what may be commanded; the supervisor calls this every tick.
 
-def limit_rate(
-    u_c: ArrayLike,
-    u_max: ArrayLike,
-    u_prev: ArrayLike | None = None,
-    max_step: ArrayLike | None = None,
-    dose_room: ArrayLike | None = None,
-    dt: ArrayLike | None = None,
-) -> np.ndarray:
-    """Limit requested rates u_c (mg/min) to what may be commanded.
-
-    Applied in this order, per lane:
+    Applied in this order:
 
     1. Non-finite u_c (NaN, +-inf) never passes: it is replaced by u_prev when
        given (hold the last rate), else by 0.  A non-finite u_prev counts as 0.
@@ -34,45 +30,9 @@ def limit_rate(
        A NaN or negative u_max or dose_room counts as 0 (fail safe); a dose_room
        of +inf means no dose limit.
 
-    Returns a new float array of the broadcast shape (0-d for scalar input).
+    Returns a float.
     Raises ValueError for a negative or NaN max_step, or dose_room without a
     positive finite dt.
-    """
-    u = np.asarray(u_c, dtype=float)
-    if u_prev is not None:
-        up = np.asarray(u_prev, dtype=float)
-        up = np.where(np.isfinite(up), up, 0.0)
-        u = np.where(np.isfinite(u), u, up)
-        if max_step is not None:
-            step = np.asarray(max_step, dtype=float)
-            if np.any(~(step >= 0.0)):
-                raise ValueError(f"max_step must be >= 0 mg/min per tick, got {max_step!r}")
-            u = np.clip(u, up - step, up + step)
-    else:
-        u = np.where(np.isfinite(u), u, 0.0)
-    hi = np.asarray(u_max, dtype=float)
-    hi = np.where(hi > 0.0, hi, 0.0)  # NaN compares False -> 0
-    if dose_room is not None:
-        dt_a = np.asarray(dt if dt is not None else np.nan, dtype=float)
-        if np.any(~(np.isfinite(dt_a) & (dt_a > 0.0))):
-            raise ValueError(f"dose_room needs a finite dt > 0 min, got dt={dt!r}")
-        room = np.asarray(dose_room, dtype=float)
-        room = np.where(room > 0.0, room, 0.0)
-        hi = np.minimum(hi, room / dt_a)
-    return np.clip(u, 0.0, hi)
-
-
-def limit_rate_scalar(
-    u_c: float,
-    u_max: float,
-    u_prev: float | None = None,
-    max_step: float | None = None,
-    dose_room: float | None = None,
-    dt: float | None = None,
-) -> float:
-    """limit_rate() for one lane with Python floats (no numpy overhead).
-
-    Same rules and errors as limit_rate(); the supervisor calls this every tick.
     """
     u = float(u_c)
     if u_prev is not None:
