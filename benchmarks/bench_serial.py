@@ -60,8 +60,8 @@ def bed_class(cls):
         bed_mod.SimBed = orig
 
 
-def run(cfg: Config) -> dict:
-    code, summary = asyncio.run(run_session(cfg, sim=True, quiet=True))
+def run(cfg: Config, bed_hooks=()) -> dict:
+    code, summary = asyncio.run(run_session(cfg, sim=True, quiet=True, bed_hooks=bed_hooks))
     if code != 0:
         raise SystemExit(f"session failed with exit code {code}: {summary}")
     return summary
@@ -71,7 +71,6 @@ def serial_exact(cfg: Config, tmp: Path) -> dict:
     """A serial session; its metrics also over the bed's unrounded marker (what the patient did)."""
     import numpy as np
 
-    from claddaemon import serial_transport
     from claddaemon.build import build_session
     from claddaemon.record import SessionRecord
     from claddaemon.metrics import session_metrics
@@ -85,11 +84,7 @@ def serial_exact(cfg: Config, tmp: Path) -> dict:
     path = tmp / f"serial-{cfg.session.controller}.sqlite"
     path.unlink(missing_ok=True)
     cfg.set("output", "record", str(path))
-    serial_transport.sim_bed_hooks.append(hook)
-    try:
-        s = run(cfg)
-    finally:
-        serial_transport.sim_bed_hooks.remove(hook)
+    s = run(cfg, bed_hooks=[hook])
     plan = build_session(cfg).plan
     with SessionRecord(path, readonly=True) as rec:
         ta = rec.tick_arrays(rec.sessions()[-1].id)

@@ -52,7 +52,7 @@ class DeviceEvents:
 
 
 async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
-                      new_session: bool = False) -> tuple[int, dict]:
+                      new_session: bool = False, bed_hooks=()) -> tuple[int, dict]:
     """Run one session; returns (exit code, summary dict).
 
     A session ends once.  With a record whose last session was interrupted
@@ -62,7 +62,8 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
     closed loop resumes bumplessly.  A record whose last session ended
     (completed, or stopped by the operator / SIGTERM) is refused unless
     new_session (--new-session) asks for a new one.  Every output path and
-    value is checked before that (ConfigError).
+    value is checked before that (ConfigError).  bed_hooks (with sim): called with each
+    device-side wrapper a transport builds around the simulated bed (SimBed.device_hooks).
     """
     from .preflight import check_outputs, check_pace
 
@@ -74,7 +75,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
         check_pace(cfg, speed, s.timing.Tu_s)
         clock = Clock(speed)
         device_events = DeviceEvents(clock)
-        devices = await open_devices(cfg, stack, sim, s, clock, device_events)
+        devices = await open_devices(cfg, stack, sim, s, clock, device_events, bed_hooks)
         sup, validator, history = _safety(cfg, s, record, resume, devices)
         sinks = _sinks(cfg, stack, record, quiet, clock)
         if resume is None and record is not None:
@@ -321,7 +322,7 @@ def _replay(bed, history) -> None:
 
 
 async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool, session: Session,
-                       clock: Clock | None = None, events=None) -> DeviceSet:
+                       clock: Clock | None = None, events=None, bed_hooks=()) -> DeviceSet:
     """The devices of the transport registered as [transport] kind (entry-point group
     claddaemon.transports); with sim, on a simulated bed (DeviceSet.bed)."""
     bed = None
@@ -334,7 +335,7 @@ async def open_devices(cfg: Config, stack: contextlib.AsyncExitStack, sim: bool,
                       "(the devices are simulated)", file=sys.stderr)
 
         bed = SimBed(session.patient, session.scenario, session.timing, cfg.session.seed,
-                     cfg.pump.concentration_mg_ml)
+                     cfg.pump.concentration_mg_ml, device_hooks=bed_hooks)
         for f in cfg.sim.faults:
             bed.inject(f["kind"], f["t_start"], f["t_end"], f.get("value"))
     try:

@@ -50,11 +50,6 @@ VISTA_PERIODS_S = (1, 5, 60, 300)
 #: wall s between device open attempts while waiting [transport] wait_s
 OPEN_RETRY_S = 0.5
 
-#: Called with the SerialBed after its emulators started and before the drivers open
-#: (tests and benchmarks: fault schedules).  Not used in production.
-sim_bed_hooks: list[Callable] = []
-
-
 class SessionTime:
     """Session time (min) for the drivers' time stamps: the daemon clock's now(); 0.0 before
     the session clock starts."""
@@ -257,7 +252,7 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
                        seed=cfg.session.seed, wait_s=tr.wait_s)
         sb.start()
         stack.callback(sb.stop)
-        for hook in list(sim_bed_hooks):
+        for hook in bed.device_hooks:  # run_session(bed_hooks=...): tests' and benchmarks' fault schedules
             hook(sb)
         pump_port, monitor_port = sb.pump_port, sb.monitor_port
         pump_time: Callable[[], float] = lambda: bed.t  # noqa: E731

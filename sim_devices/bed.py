@@ -41,9 +41,13 @@ class SimBed:
     """Patient + pump + monitor following the daemon's clock."""
 
     def __init__(self, patient: Patient, scenario: Scenario, timing: Timing, seed: int = 0,
-                 concentration_mg_ml: float = 10.0):
+                 concentration_mg_ml: float = 10.0, device_hooks=()):
         if not concentration_mg_ml > 0:
             raise ValueError(f"concentration_mg_ml = {concentration_mg_ml}: must be > 0")
+        #: called with each device-side wrapper a transport builds around this bed (the serial
+        #: transport's SerialBed, after its emulators started, before the drivers open): tests and
+        #: benchmarks schedule wire faults or collect samples there
+        self.device_hooks = tuple(device_hooks)
         self.patient = patient
         self.scenario = scenario
         self.timing = timing

@@ -32,8 +32,8 @@ def _cfg(**kw) -> Config:
     return cfg
 
 
-def _run(cfg, sim=True):
-    return asyncio.run(run_session(cfg, sim=sim, quiet=True))
+def _run(cfg, sim=True, beds=None):
+    return asyncio.run(run_session(cfg, sim=sim, quiet=True, bed_hooks=[beds.hook] if beds else ()))
 
 
 class _Beds:
@@ -43,17 +43,15 @@ class _Beds:
         self.made, self.schedules = [], []
 
 
-@pytest.fixture
-def beds(monkeypatch):
-    b = _Beds()
-
-    def hook(sb):
-        b.made.append(sb)
-        for fn in b.schedules:
+    def hook(self, sb):
+        self.made.append(sb)
+        for fn in self.schedules:
             fn(sb)
 
-    monkeypatch.setattr(serial_transport, "sim_bed_hooks", [hook])
-    return b
+
+@pytest.fixture
+def beds():
+    return _Beds()
 
 
 # --------------------------------------------------------------------------- formatting
@@ -82,11 +80,11 @@ def test_wire_rate_is_the_pumps_4_digit_format():
 
 @pytest.mark.parametrize("marker", ["bsr", "bis"])
 def test_serial_session_reproduces_the_embedded_one_up_to_number_formatting(monkeypatch, beds, marker):
-    _, ser = _run(_cfg(marker=marker))
-    _, emb = _run(_cfg(marker=marker, transport="embedded"))
+    _, ser = _run(_cfg(marker=marker), beds=beds)
+    _, emb = _run(_cfg(marker=marker, transport="embedded"), beds=beds)
     with monkeypatch.context() as m:
         m.setattr("sim_devices.bed.SimBed", formatted_bed_class(True, True, marker))
-        _, fmt = _run(_cfg(marker=marker, transport="embedded"))
+        _, fmt = _run(_cfg(marker=marker, transport="embedded"), beds=beds)
     assert ser["ticks"] == emb["ticks"] == fmt["ticks"] == 720
     assert ser["alarms"] == [] and ser["overruns"] == 0
     # the serial session is the embedded one with the protocols' number formatting
@@ -125,7 +123,7 @@ def _tick(ta, t):
 def test_monitor_port_vanishing_is_detected_at_once_held_and_resumed(beds, tmp_path):
     rec = tmp_path / "mon.sqlite"
     beds.schedules.append(lambda sb: sb.schedule_outage("monitor", 15.0, 15.5))
-    code, s = _run(_cfg(duration=30.0, record=str(rec)))
+    code, s = _run(_cfg(duration=30.0, record=str(rec)), beds=beds)
     assert code == 0 and s["ticks"] == 360
     ev, ta = _events(rec)
     lost = _first(ev, "monitor_disconnected", 15.0)
@@ -149,7 +147,7 @@ def test_monitor_port_vanishing_is_detected_at_once_held_and_resumed(beds, tmp_p
 def test_pump_port_vanishing_for_one_tick_is_retried_and_resumed(beds, tmp_path):
     rec = tmp_path / "pump1.sqlite"
     beds.schedules.append(lambda sb: sb.schedule_outage("pump", 15.0, 15.05))
-    code, s = _run(_cfg(duration=30.0, record=str(rec)))
+    code, s = _run(_cfg(duration=30.0, record=str(rec)), beds=beds)
     assert code == 0
     ev, ta = _events(rec)
     assert _first(ev, "pump_disconnected", 15.0)["t_min"] == pytest.approx(15.0)
@@ -167,7 +165,7 @@ def test_pump_port_vanishing_for_long_stops_the_infusion_until_the_operator_resu
     rec = tmp_path / "pump2.sqlite"
     beds.schedules.append(lambda sb: sb.schedule_outage("pump", 15.0, 15.5))
     cmds = [{"t": 16.0, "kind": "mode", "value": "auto"}]
-    code, s = _run(_cfg(duration=30.0, record=str(rec), commands=cmds))
+    code, s = _run(_cfg(duration=30.0, record=str(rec), commands=cmds), beds=beds)
     assert code == 0
     ev, ta = _events(rec)
     kinds = [(round(e["t_min"], 3), e["kind"]) for e in ev if e["t_min"] >= 15.0 - 1e-9]
@@ -213,7 +211,7 @@ def test_safe_mode_keepalive_runs_on_wall_time_during_a_lock_step_stall(beds, mo
 
     beds.schedules.append(lambda sb: sb.schedule(6.0, stall, "2.5 s wall stall"))
     rec = tmp_path / "ka.sqlite"
-    code, s = _run(_cfg(duration=8.0, record=str(rec)))
+    code, s = _run(_cfg(duration=8.0, record=str(rec)), beds=beds)
     assert code == 0
     sb = beds.made[0]
     assert sb.pump_driver.safe_mode_s == 2 and sb.pump_driver.keepalives_sent >= 2
@@ -225,7 +223,7 @@ def test_safe_mode_keepalive_runs_on_wall_time_during_a_lock_step_stall(beds, mo
 
 
 def test_pump_is_stopped_and_ports_removed_at_exit(beds):
-    code, s = _run(_cfg(duration=8.0))
+    code, s = _run(_cfg(duration=8.0), beds=beds)
     assert code == 0
     sb = beds.made[0]
     assert not sb.pump_emu.running and sb.bed.rate == 0.0 and not sb.bed.running
