@@ -14,6 +14,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from .safety.supervisor import COMMANDS
+
 
 class ConfigError(ValueError):
     """A configuration value is wrong; the message names the key and what is allowed."""
@@ -221,7 +223,7 @@ def _fault(f, where) -> dict:
     return out
 
 
-COMMAND_KINDS = ("set_point", "mode", "manual_rate", "ack_alarm")
+COMMAND_KINDS = COMMANDS  # the supervisor's operator command kinds
 
 
 def _command(c, where) -> dict:

@@ -39,11 +39,12 @@ import zenoh
 from adapters import zenoh_transport as zt
 from adapters.zenoh_transport import SchemaError, decode, encode
 
+from .safety.supervisor import COMMANDS
+
 log = logging.getLogger("claddaemon.ctl")
 
 K_CTL_CMD = "ctl.cmd"
 K_CTL_ACK = "ctl.ack"
-COMMANDS = ("set_point", "mode", "manual_rate", "ack_alarm")
 QUERIES = COMMANDS + ("status",)
 DEFAULT_CTL_PORT = 7448
 DEFAULT_CTL_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_CTL_PORT}"

@@ -105,3 +105,16 @@ def test_the_simulators_noise_variance_is_not_controller_design_code():
     bad = [(s, d) for s, d, *_ in _arrows()
            if (s.startswith("sim_devices") or s.startswith("claddaemon.study")) and d.startswith("claddaemon.control.lqg_design")]
     assert not bad
+
+
+def test_the_operator_command_kinds_have_one_definition():
+    """The supervisor's COMMANDS is the list; [sim] commands, the ctl server and the ctl CLI spellings follow it."""
+    from claddaemon import config, ctl, ctl_server
+    from claddaemon.safety import COMMANDS
+
+    assert config.COMMAND_KINDS is COMMANDS
+    assert ctl_server.QUERIES == COMMANDS + ("status",)
+    assert set(ctl.KINDS.values()) == set(COMMANDS) | {"status"}
+    bad = [p.relative_to(ROOT) for p in (ROOT / "claddaemon").rglob("*.py")
+           if p.name != "supervisor.py" and '("set_point", "mode", "manual_rate", "ack_alarm")' in p.read_text()]
+    assert not bad, bad

@@ -9,11 +9,12 @@ from .config import SafetyConfig
 from .limits import limit_rate_scalar
 from .marker import MarkerCondition, MarkerValidator, MarkerVerdict
 from .events import AlarmEvent, ModeChange, SupervisorEvent
-from .supervisor import AUTOMATIC, Decision, Mode, SafetySupervisor, TickContext
+from .supervisor import AUTOMATIC, COMMANDS, Decision, Mode, SafetySupervisor, TickContext
 
 __all__ = [
     "ALARM_SPECS",
     "AUTOMATIC",
+    "COMMANDS",
     "Alarm",
     "AlarmKind",
     "AlarmEvent",

@@ -67,6 +67,7 @@ class Mode(enum.StrEnum):
 
 
 AUTOMATIC = frozenset({Mode.AUTO, Mode.HOLD, Mode.FALLBACK})
+#: the operator command kinds (the one list: [sim] commands in config.py and the ctl server use it)
 COMMANDS = ("set_point", "mode", "manual_rate", "ack_alarm")
 OPERATOR_MODES = ("auto", "manual", "stop")
 
