@@ -283,8 +283,9 @@ class PumpLink:
                 log.warning("%s: reconnect attempt %d failed: %s; next try in %.1f s", self.tag(), attempt, why, nxt)
                 continue
             self.reconnects += 1
-            self._set_state(CONNECTED)
+            # log first: whoever sees the link connected also finds its log line
             log.info("%s: reconnected after %d attempt(s) (%s)", self.tag(), attempt, self.mode_text())
+            self._set_state(CONNECTED)
             return
 
     def mode_text(self) -> str:
