@@ -110,7 +110,23 @@ def test_overruns_skip_ticks_but_never_the_start_of_the_session():
     assert code == 5  # ran to its end, but not every tick: not a success (tests/test_preflight.py)
     assert s["overruns"] > 0 and 0 < s["ticks"] < 360
     # the session still started (induction at the first tick): drug was given and accounted
-    assert s["dose_mg"] > 0 and s["delivered_mg"] == pytest.approx(s["dose_mg"], rel=0.005)
+    # the account is what the bed delivered: skipped ticks at tick times, the exit at the bed's own time (it
+    # moves in whole integration steps; accounting the exit at the clock's time was 0.6-0.8 % off under load)
+    assert s["dose_mg"] > 0 and s["delivered_mg"] == pytest.approx(s["dose_mg"], rel=1e-6)
+
+
+def test_paced_session_ending_at_a_rate_accounts_the_exit_at_the_time_the_pump_stopped():
+    """A paced session that ends infusing: the pump stops at the bed's time (a whole integration step), not at
+    the clock's (a little later): the supervisor's dose equals the pump's read-back exactly."""
+    import asyncio
+
+    cfg = _cfg("pid", duration=10.0)
+    cfg.set("session", "speed", "600")
+    cfg.set("sim", "commands", [{"t": 8.0, "kind": "manual_rate", "value": 20.0}])
+    code, s = asyncio.run(run_session(cfg, sim=True, quiet=True))
+    assert code in (0, 5)  # 5: a loaded machine missed a 600x deadline (still accounted)
+    assert s["delivered_mg"] > 40.0  # the manual rate ran to the end
+    assert s["dose_mg"] == pytest.approx(s["delivered_mg"], rel=1e-9)
 
 
 def test_loop_hands_one_tick_record_per_tick_to_every_sink():

@@ -493,6 +493,11 @@ class ControlLoop:
             # a paced simulated pump ran on until now (skipped last ticks, a stall before SIGTERM)
             with contextlib.suppress(DeviceError):
                 await self.sim_clock.advance_to(t)
+            # the bed moves in whole integration steps, so it stops (or holds) the pump at its own time,
+            # up to one step before t: settle the dose account to the time the exit state is applied
+            bed_t = getattr(self.sim_clock, "bed_t", None)
+            if isinstance(bed_t, float) and math.isfinite(bed_t) and (self.result.t[-1] if self.result.t else 0.0) <= bed_t < t:
+                t = bed_t
         d = self.sup.shutdown(t, rate_in_force=self.u_applied)
         self._supervisor_events(d.events)
         try:
