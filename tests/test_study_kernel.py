@@ -174,3 +174,16 @@ def test_simulation_alone_gives_the_same_traces_without_metrics():
     a = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 1, engine="numba")
     b = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 1, engine="numba", metrics=False)
     assert b.metrics == {} and np.array_equal(a.y, b.y) and np.array_equal(a.u, b.u)
+
+
+def test_kept_lanes_across_blocks_get_the_same_traces_and_every_lane_the_same_metrics():
+    # the kernel simulates lanes in blocks of kernel.LB; kept lanes in different blocks and positions
+    lanes = [Lane(p, d, 1e-4) for d in PAPER_DESIGNS[:2] for p in PATS[:20]]
+    sc = PAPER.replace(duration_min=40.0)
+    full = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 2, engine="numba")
+    keep = np.array([0, kernel.LB - 1, kernel.LB, 27, 39])
+    part = run_lanes(lanes, sc, Timing(5.0, None, 1e-4), 2, engine="numba", traces=keep)
+    assert part.y.shape == (full.y.shape[0], keep.size)
+    assert np.array_equal(part.y, full.y[:, keep]) and np.array_equal(part.u, full.u[:, keep])
+    for m in full.metrics:
+        assert np.array_equal(part.metrics[m], full.metrics[m]), m

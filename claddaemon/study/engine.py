@@ -214,17 +214,17 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     jfac = np.array([f for _, f in jumps], dtype=float)
     ysp = np.ascontiguousarray(plan.y_sp, dtype=float)
     induction = np.ascontiguousarray(plan.induction)
-    # rows of the trace arrays: kept lanes get their own, the others share a scratch row
+    # rows of the trace arrays: kept lanes get their own, the others none (rowmap -1)
     if traces is True:
         stored = np.arange(n)
     elif traces is False or traces is None:
         stored = np.arange(0)
     else:
         stored = np.asarray(traces, dtype=np.int64)
-    rowmap = np.full(n, stored.size, dtype=np.int64)
+    rowmap = np.full(n, -1, dtype=np.int64)
     rowmap[stored] = np.arange(stored.size)
     want_yt = traces is True or scenario.metric_signal == "true"
-    nrow = stored.size + (1 if stored.size < n else 0)
+    nrow = stored.size
     Y = np.empty((nrow, T))
     U = np.empty((nrow, T))
     YT = np.empty((nrow, T)) if want_yt else np.empty((0, T))

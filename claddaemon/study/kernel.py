@@ -11,11 +11,15 @@ All parameters are taken from the very controller objects the numpy engine
 builds (control.design.build_controllers), so designs cannot drift apart.
 
 The session metrics (metrics.lane_metrics) are fused too (_metrics_row, called for each lane as
-it finishes, on its trace while it is in cache).  Lanes are independent: each lane runs all its steps with its state in
-registers, and writes its marker y and applied rate u lanes-first (lane, tick)
-for the metrics.  The result of a lane therefore does not depend on which other
-lanes share its chunk (a chunk, a dask task, or a single-session rerun give
-bit-identical numbers).
+its block finishes).  Lanes are independent.  They run in blocks of LB lanes side by side: the
+loop over the block's lanes is the inner one, so the CPU overlaps the independent lanes' work
+(the libm pow of the Hill output, the plant's matrix-vector product, the controller) instead of
+waiting on one lane's dependency chain; the lane-dependent decisions (saturation, anti-windup)
+are selects, not branches.  Each lane's arithmetic is the same operations in the same order
+whatever its block (no fastmath, no reassociation, no FMA contraction), so the result of a lane
+does not depend on which other lanes share its block or chunk (a chunk, a dask task, or a
+single-session rerun give bit-identical numbers).  A block's y and u (ticks, LB) stay in a
+block buffer for its lanes' metrics; only kept lanes are copied out.
 
 Compilation is cached on disk (numba cache=True: __pycache__ beside this file,
 or NUMBA_CACHE_DIR; when neither is writable, a per-user cache directory is
@@ -90,11 +94,12 @@ def _sat(uc, umax):
 
 @njit(cache=True, inline="always")
 def _windup(mode, uc, umax, e):
+    """control.base.Controller's anti-windup test (bitwise &, |: no branches on the lane's data)."""
     if mode == 0:
-        return uc <= 0.0 or uc >= umax
+        return (uc <= 0.0) | (uc >= umax)
     if mode == 1:
         return False
-    return (uc <= 0.0 and e < 0.0) or (uc >= umax and e > 0.0)
+    return ((uc <= 0.0) & (e < 0.0)) | ((uc >= umax) & (e > 0.0))
 
 
 @njit(cache=True, inline="always")
@@ -106,6 +111,9 @@ def _hill(x4, x50, gam, e0, emax, unit):
     return e0 + emax * r / (1.0 + r)
 
 
+LB = 16  # lanes per block (measured: 8 and 16 fastest, 32 and 64 slower: the block state leaves L1)
+
+
 @njit(cache=True, nogil=True)
 def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jstep, jfac,
                ysp, induction, first_closed, spt, sps, n_steps,
@@ -113,85 +121,138 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     """PID lanes.  pat (n,) patient row of Ad (p,4,4), Bd (p,4), x50, gam, e0, emax, z_noise (p, samples);
     nscale (n,) noise sd; dfac (samples,) output disturbance; jstep/jfac state jumps (sorted);
     ysp, induction (ticks,); gains (n,); decay = exp(-T_u/T_f).  Outputs: lane ln's y, u (and the true
-    y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) (lanes whose traces are not kept share a
-    scratch row); its metrics (_metrics_row, on YT if mtrue else Y; window ticks kw0.., centred hours
+    y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) if rowmap[ln] >= 0 (-1: not kept); its metrics (_metrics_row, on YT if mtrue else Y; window ticks kw0.., centred hours
     thc) in M[ln] when M has rows."""
     n = pat.shape[0]
     nj = jstep.shape[0]
-    m = ysp.shape[0] - kw0
+    T = ysp.shape[0]
+    m = T - kw0
     pe = np.empty(max(m, 0))
     ape = np.empty(max(m, 0))
-    for ln in range(n):
-        r = rowmap[ln]
-        p = pat[ln]
-        x0 = 0.0
-        x1 = 0.0
-        x2 = 0.0
-        x3 = 0.0
-        u = uind[ln]
-        um = umax[ln]
-        z = 0.0
-        e = 0.0
-        xf = 0.0
+    YB = np.empty((T, LB))
+    UB = np.empty((T, LB))
+    YTB = np.empty((T, LB if want_yt else 0))
+    A = np.empty((20, LB))  # per-lane plant: Ad row-major, then Bd
+    P = np.empty((10, LB))  # per-lane: x50, gam, e0, emax, sd, umax, uind, Kp, Ki, kdtf
+    P2 = np.empty((2, LB))  # uo, decay
+    X = np.zeros((4, LB))
+    ym = np.zeros(LB)
+    yt = np.zeros(LB)
+    u = np.zeros(LB)
+    z = np.zeros(LB)
+    xf = np.zeros(LB)
+    pb = np.zeros(LB, dtype=np.int64)
+    for b0 in range(0, n, LB):
+        nb = min(LB, n - b0)
+        for b in range(nb):
+            ln = b0 + b
+            p = pat[ln]
+            pb[b] = p
+            for i in range(4):
+                for c in range(4):
+                    A[4 * i + c, b] = Ad[p, i, c]
+                A[16 + i, b] = Bd[p, i]
+                X[i, b] = 0.0
+            P[0, b] = x50[p]
+            P[1, b] = gam[p]
+            P[2, b] = e0[p]
+            P[3, b] = emax[p]
+            P[4, b] = nscale[ln]
+            P[5, b] = umax[ln]
+            P[6, b] = uind[ln]
+            P[7, b] = Kp[ln]
+            P[8, b] = Ki[ln]
+            P[9, b] = kdtf[ln]
+            P2[0, b] = uo[ln]
+            P2[1, b] = decay[ln]
+            u[b] = uind[ln]
+            z[b] = 0.0
+            xf[b] = 0.0
+            ym[b] = 0.0
+            yt[b] = 0.0
         xf_set = False
         engaged = False
-        wu = False
-        ym = 0.0
-        yt = 0.0
         ji = 0
-        a = decay[ln]
-        a00, a01, a02, a03 = Ad[p, 0, 0], Ad[p, 0, 1], Ad[p, 0, 2], Ad[p, 0, 3]
-        a10, a11, a12, a13 = Ad[p, 1, 0], Ad[p, 1, 1], Ad[p, 1, 2], Ad[p, 1, 3]
-        a20, a21, a22, a23 = Ad[p, 2, 0], Ad[p, 2, 1], Ad[p, 2, 2], Ad[p, 2, 3]
-        a30, a31, a32, a33 = Ad[p, 3, 0], Ad[p, 3, 1], Ad[p, 3, 2], Ad[p, 3, 3]
-        b0, b1, b2, b3 = Bd[p, 0], Bd[p, 1], Bd[p, 2], Bd[p, 3]
-        px50, pgam, pe0, pemax, sd = x50[p], gam[p], e0[p], emax[p], nscale[ln]
         j = 0  # next monitor sample, at step j * sps
         k = 0  # next control tick, at step k * spt
         next_sample = 0
         next_tick = 0
         for step in range(n_steps):
             while ji < nj and jstep[ji] == step:
-                x3 = x3 * jfac[ji]
+                for b in range(nb):
+                    X[3, b] = X[3, b] * jfac[ji]
                 ji += 1
             if step == next_sample:  # (counters, not step % sps: no integer division per step)
-                yt = _hill(dfac[j] * x3, px50, pgam, pe0, pemax, unit)
-                ym = yt + sd * z_noise[p, j]
+                df = dfac[j]
+                for b in range(nb):
+                    v = _hill(df * X[3, b], P[0, b], P[1, b], P[2, b], P[3, b], unit)
+                    yt[b] = v
+                    ym[b] = v + P[4, b] * z_noise[pb[b], j]
                 j += 1
                 next_sample += sps
             if step == next_tick:
                 if k == first_closed:
-                    z = 0.0
+                    for b in range(nb):
+                        z[b] = 0.0
                     engaged = True
                 if not xf_set:
-                    xf = ym
+                    for b in range(nb):
+                        xf[b] = ym[b]
                     xf_set = True
-                e = ysp[k] - ym
-                uc = uo[ln] + Kp[ln] * e + Ki[ln] * z - kdtf[ln] * (ym - xf)
-                wu = _windup(aw, uc, um, e)
-                if induction[k]:
-                    u = uind[ln]
-                else:
-                    u = _sat(uc, um)
-                Y[r, k] = ym
-                U[r, k] = u
+                ys = ysp[k]
+                ind = induction[k]
+                for b in range(nb):
+                    y = ym[b]
+                    um = P[5, b]
+                    e = ys - y
+                    uc = P2[0, b] + P[7, b] * e + P[8, b] * z[b] - P[9, b] * (y - xf[b])
+                    wu = _windup(aw, uc, um, e)
+                    if ind:
+                        u[b] = P[6, b]
+                    else:
+                        u[b] = _sat(uc, um)
+                    YB[k, b] = y
+                    UB[k, b] = u[b]
+                    if engaged:  # (a select, not a branch, on the lane's windup)
+                        zb = z[b]
+                        zn = zb + e * Tu
+                        z[b] = zb if wu else zn
+                    xf[b] = y + (xf[b] - y) * P2[1, b]
                 if want_yt:
-                    YT[r, k] = yt
-                if engaged and not wu:
-                    z += e * Tu
-                xf = ym + (xf - ym) * a
+                    for b in range(nb):
+                        YTB[k, b] = yt[b]
                 k += 1
                 next_tick += spt
-            n0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * u
-            n1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * u
-            n2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * u
-            n3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * u
-            x0 = n0
-            x1 = n1
-            x2 = n2
-            x3 = n3
-        if M.shape[0] > 0 and n_steps > 0:
-            _metrics_row(YT[r] if mtrue else Y[r], U[r], ysp, kw0, thc, pe, ape, M, ln)
+            for b in range(nb):
+                x0 = X[0, b]
+                x1 = X[1, b]
+                x2 = X[2, b]
+                x3 = X[3, b]
+                ub = u[b]
+                X[0, b] = A[0, b] * x0 + A[1, b] * x1 + A[2, b] * x2 + A[3, b] * x3 + A[16, b] * ub
+                X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
+                X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
+                X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape)
+
+
+@njit(cache=True, inline="always")
+def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape):
+    """A block's traces into the lanes' rows of Y, U, YT, and its lanes' metrics into M."""
+    T = YB.shape[0]
+    if n_steps == 0:
+        return
+    for b in range(nb):
+        r = rowmap[b0 + b]
+        if r >= 0:  # a kept lane
+            for k in range(T):
+                Y[r, k] = YB[k, b]
+                U[r, k] = UB[k, b]
+            if want_yt and YT.shape[0] > 0:
+                for k in range(T):
+                    YT[r, k] = YTB[k, b]
+        if M.shape[0] > 0:
+            _metrics_row(YTB[:, b] if mtrue else YB[:, b], UB[:, b], ysp, kw0, thc, pe, ape, M, b0 + b)
 
 
 @njit(cache=True, nogil=True)
@@ -204,119 +265,152 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     the nominal model's ZOH over T_u; kf_in 0 applied, 1 applied-integral, 2 lqg."""
     n = pat.shape[0]
     nj = jstep.shape[0]
-    m = ysp.shape[0] - kw0
+    T = ysp.shape[0]
+    m = T - kw0
+    nsp = FF.shape[0]
     pe = np.empty(max(m, 0))
     ape = np.empty(max(m, 0))
-    for ln in range(n):
-        r = rowmap[ln]
-        p = pat[ln]
-        x0 = 0.0
-        x1 = 0.0
-        x2 = 0.0
-        x3 = 0.0
-        h0 = 0.0
-        h1 = 0.0
-        h2 = 0.0
-        h3 = 0.0
-        u = uind[ln]
-        um = umax[ln]
-        ki = KI[ln]
-        k0 = Kc[ln, 0]
-        k1 = Kc[ln, 1]
-        k2 = Kc[ln, 2]
-        k3 = Kc[ln, 3]
-        l0 = L[ln, 0]
-        l1 = L[ln, 1]
-        l2 = L[ln, 2]
-        l3 = L[ln, 3]
-        z = 0.0
-        e = 0.0
-        uc = 0.0
+    YB = np.empty((T, LB))
+    UB = np.empty((T, LB))
+    YTB = np.empty((T, LB if want_yt else 0))
+    A = np.empty((20, LB))
+    P = np.empty((16, LB))  # x50, gam, e0, emax, sd, umax, uind, KI, Kc0..3, L0..3
+    FB = np.empty((nsp, LB))
+    X = np.zeros((4, LB))
+    H = np.zeros((4, LB))
+    ym = np.zeros(LB)
+    yt = np.zeros(LB)
+    u = np.zeros(LB)
+    z = np.zeros(LB)
+    pb = np.zeros(LB, dtype=np.int64)
+    f00, f01, f02, f03 = Fm[0, 0], Fm[0, 1], Fm[0, 2], Fm[0, 3]
+    f10, f11, f12, f13 = Fm[1, 0], Fm[1, 1], Fm[1, 2], Fm[1, 3]
+    f20, f21, f22, f23 = Fm[2, 0], Fm[2, 1], Fm[2, 2], Fm[2, 3]
+    f30, f31, f32, f33 = Fm[3, 0], Fm[3, 1], Fm[3, 2], Fm[3, 3]
+    g0, g1, g2, g3 = Gm[0], Gm[1], Gm[2], Gm[3]
+    for b0 in range(0, n, LB):
+        nb = min(LB, n - b0)
+        for b in range(nb):
+            ln = b0 + b
+            p = pat[ln]
+            pb[b] = p
+            for i in range(4):
+                for c in range(4):
+                    A[4 * i + c, b] = Ad[p, i, c]
+                A[16 + i, b] = Bd[p, i]
+                X[i, b] = 0.0
+                H[i, b] = 0.0
+                P[8 + i, b] = Kc[ln, i]
+                P[12 + i, b] = L[ln, i]
+            P[0, b] = x50[p]
+            P[1, b] = gam[p]
+            P[2, b] = e0[p]
+            P[3, b] = emax[p]
+            P[4, b] = nscale[ln]
+            P[5, b] = umax[ln]
+            P[6, b] = uind[ln]
+            P[7, b] = KI[ln]
+            for s in range(nsp):
+                FB[s, b] = FF[s, ln]
+            u[b] = uind[ln]
+            z[b] = 0.0
+            ym[b] = 0.0
+            yt[b] = 0.0
         engaged = False
-        wu = False
         fresh = False
-        ym = 0.0
-        yt = 0.0
         ji = 0
-        a00, a01, a02, a03 = Ad[p, 0, 0], Ad[p, 0, 1], Ad[p, 0, 2], Ad[p, 0, 3]
-        a10, a11, a12, a13 = Ad[p, 1, 0], Ad[p, 1, 1], Ad[p, 1, 2], Ad[p, 1, 3]
-        a20, a21, a22, a23 = Ad[p, 2, 0], Ad[p, 2, 1], Ad[p, 2, 2], Ad[p, 2, 3]
-        a30, a31, a32, a33 = Ad[p, 3, 0], Ad[p, 3, 1], Ad[p, 3, 2], Ad[p, 3, 3]
-        b0, b1, b2, b3 = Bd[p, 0], Bd[p, 1], Bd[p, 2], Bd[p, 3]
-        px50, pgam, pe0, pemax, sd = x50[p], gam[p], e0[p], emax[p], nscale[ln]
         j = 0  # next monitor sample, at step j * sps
         k = 0  # next control tick, at step k * spt
         next_sample = 0
         next_tick = 0
         for step in range(n_steps):
             while ji < nj and jstep[ji] == step:
-                x3 = x3 * jfac[ji]
+                for b in range(nb):
+                    X[3, b] = X[3, b] * jfac[ji]
                 ji += 1
             if step == next_sample:  # (counters, not step % sps: no integer division per step)
-                yt = _hill(dfac[j] * x3, px50, pgam, pe0, pemax, unit)
-                ym = yt + sd * z_noise[p, j]
+                df = dfac[j]
+                for b in range(nb):
+                    v = _hill(df * X[3, b], P[0, b], P[1, b], P[2, b], P[3, b], unit)
+                    yt[b] = v
+                    ym[b] = v + P[4, b] * z_noise[pb[b], j]
                 j += 1
                 next_sample += sps
                 fresh = True
             if step == next_tick:
                 if k == first_closed:
-                    z = 0.0
+                    for b in range(nb):
+                        z[b] = 0.0
                     engaged = True
                 s = spi[k]
                 yk = ysp[k]
-                if feedthrough and fresh:
-                    inn = (ym - yk + CX[s]) - c4 * h3
-                    h0 += l0 * inn
-                    h1 += l1 * inn
-                    h2 += l2 * inn
-                    h3 += l3 * inn
-                uc = FF[s, ln] - (k0 * h0 + k1 * h1 + k2 * h2 + k3 * h3) + ki * z
-                if fresh and not feedthrough:
-                    inn = (ym - yk + CX[s]) - c4 * h3
-                    h0 += l0 * inn
-                    h1 += l1 * inn
-                    h2 += l2 * inn
-                    h3 += l3 * inn
-                fresh = False
-                e = yk - ym
-                wu = _windup(aw, uc, um, e)
-                if induction[k]:
-                    u = uind[ln]
-                else:
-                    u = _sat(uc, um)
-                Y[r, k] = ym
-                U[r, k] = u
+                cx = CX[s]
+                ind = induction[k]
+                pre = feedthrough and fresh
+                post = fresh and not feedthrough
+                kf = 2 if (kf_in == 2 and engaged) else (1 if (kf_in == 1 and engaged) else 0)
+                for b in range(nb):
+                    y = ym[b]
+                    h0 = H[0, b]
+                    h1 = H[1, b]
+                    h2 = H[2, b]
+                    h3 = H[3, b]
+                    if pre:
+                        inn = (y - yk + cx) - c4 * h3
+                        h0 += P[12, b] * inn
+                        h1 += P[13, b] * inn
+                        h2 += P[14, b] * inn
+                        h3 += P[15, b] * inn
+                    ki = P[7, b]
+                    zb = z[b]
+                    um = P[5, b]
+                    uc = FB[s, b] - (P[8, b] * h0 + P[9, b] * h1 + P[10, b] * h2 + P[11, b] * h3) + ki * zb
+                    if post:
+                        inn = (y - yk + cx) - c4 * h3
+                        h0 += P[12, b] * inn
+                        h1 += P[13, b] * inn
+                        h2 += P[14, b] * inn
+                        h3 += P[15, b] * inn
+                    e = yk - y
+                    wu = _windup(aw, uc, um, e)
+                    if ind:
+                        ub = P[6, b]
+                    else:
+                        ub = _sat(uc, um)
+                    u[b] = ub
+                    YB[k, b] = y
+                    UB[k, b] = ub
+                    kiz = ki * zb
+                    if kf == 2:
+                        ukf = uc - kiz
+                    elif kf == 1:
+                        ukf = ub - kiz
+                    else:
+                        ukf = ub
+                    if engaged:  # (a select, not a branch, on the lane's windup)
+                        zn = zb + e * Tu
+                        z[b] = zb if wu else zn
+                    H[0, b] = f00 * h0 + f01 * h1 + f02 * h2 + f03 * h3 + g0 * ukf
+                    H[1, b] = f10 * h0 + f11 * h1 + f12 * h2 + f13 * h3 + g1 * ukf
+                    H[2, b] = f20 * h0 + f21 * h1 + f22 * h2 + f23 * h3 + g2 * ukf
+                    H[3, b] = f30 * h0 + f31 * h1 + f32 * h2 + f33 * h3 + g3 * ukf
                 if want_yt:
-                    YT[r, k] = yt
-                kiz = ki * z
-                if kf_in == 2 and engaged:
-                    ukf = uc - kiz
-                elif kf_in == 1 and engaged:
-                    ukf = u - kiz
-                else:
-                    ukf = u
-                if engaged and not wu:
-                    z += e * Tu
-                g0 = Fm[0, 0] * h0 + Fm[0, 1] * h1 + Fm[0, 2] * h2 + Fm[0, 3] * h3 + Gm[0] * ukf
-                g1 = Fm[1, 0] * h0 + Fm[1, 1] * h1 + Fm[1, 2] * h2 + Fm[1, 3] * h3 + Gm[1] * ukf
-                g2 = Fm[2, 0] * h0 + Fm[2, 1] * h1 + Fm[2, 2] * h2 + Fm[2, 3] * h3 + Gm[2] * ukf
-                g3 = Fm[3, 0] * h0 + Fm[3, 1] * h1 + Fm[3, 2] * h2 + Fm[3, 3] * h3 + Gm[3] * ukf
-                h0 = g0
-                h1 = g1
-                h2 = g2
-                h3 = g3
+                    for b in range(nb):
+                        YTB[k, b] = yt[b]
+                fresh = False
                 k += 1
                 next_tick += spt
-            n0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * u
-            n1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * u
-            n2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * u
-            n3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * u
-            x0 = n0
-            x1 = n1
-            x2 = n2
-            x3 = n3
-        if M.shape[0] > 0 and n_steps > 0:
-            _metrics_row(YT[r] if mtrue else Y[r], U[r], ysp, kw0, thc, pe, ape, M, ln)
+            for b in range(nb):
+                x0 = X[0, b]
+                x1 = X[1, b]
+                x2 = X[2, b]
+                x3 = X[3, b]
+                ub = u[b]
+                X[0, b] = A[0, b] * x0 + A[1, b] * x1 + A[2, b] * x2 + A[3, b] * x3 + A[16, b] * ub
+                X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
+                X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
+                X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape)
 
 
 _COMPILE: dict[str, tuple[float, bool]] = {}
