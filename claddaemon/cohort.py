@@ -105,10 +105,13 @@ def find_patient(patient_id: str, cohort: list[Patient] | None = None) -> Patien
     raise CohortError(f"no patient {patient_id!r} in the cohort (ids: nominal, {ids}{', ...' if len(cohort) > 10 else ''})")
 
 
-# Covariate box of the Schnider 1998 PK model (its volunteers as commonly cited: age 25-81 yr,
-# weight 44-123 kg, height 155-196 cm), and the James lean-body-mass formula's useful range: LBM
-# stops rising with weight at BMI 1.1e4/256 = 43 (men), 1.07e4/296 = 36 (women) kg/m^2.
-SCHNIDER_RANGES = {"age_yr": (25.0, 81.0), "height_cm": (155.0, 196.0), "weight_kg": (44.0, 123.0)}
+# Covariate box of the Schnider 1998 PK model: the extremes of its 24 volunteers (Schnider et al.,
+# Anesthesiology 1998;88:1170-82), read from the study's published data set (opentci.org, as
+# redistributed in github.com/deleveld/OpenPMX examples/schnider/data.csv: 13 men, 11 women, age 25-81 yr,
+# height 154.9-195.6 cm, weight 44.4-122.7 kg, BMI 15.9-32.1).  (The abstract says "aged 26-81 yr"; the
+# data have one volunteer of 25.)  And the James lean-body-mass formula's useful range: LBM stops rising
+# with weight at BMI 1.1e4/256 = 43 (men), 1.07e4/296 = 36 (women) kg/m^2.
+SCHNIDER_RANGES = {"age_yr": (25.0, 81.0), "height_cm": (154.9, 195.6), "weight_kg": (44.4, 122.7)}
 JAMES_BMI_MAX = {"M": 1.1e4 / 256.0, "F": 1.07e4 / 296.0}
 
 

@@ -35,7 +35,7 @@ def test_moments_are_close_to_the_source_cohort_per_sex(big):
     frac = np.mean([p.sex == "M" for p in big])
     assert frac == pytest.approx(np.mean([p.sex == "M" for p in src]), abs=0.015)
     # Truncation to the Schnider ranges moves the sample off the source where the source reaches past
-    # them: cohort44's women go down to 151 cm and up to BMI 41 (the box: >= 155 cm, BMI < 36), so their
+    # them: cohort44's women go down to 151 cm and up to BMI 41 (the box: >= 154.9 cm, BMI < 36), so their
     # sample is narrower (measured: sd ratios 0.78-0.85, weight mean -0.20 sd); the men barely touch it.
     tol = {"M": (0.1, 0.15), "F": (0.25, 0.3)}  # (mean shift in source sd, sd ratio - 1)
     for sex in ("M", "F"):
