@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
-from .config import ConfigError, load_config
+# One BLAS / OpenMP thread unless the user set them, before numpy is first imported (by .config): the
+# models are 4x4, and on a loaded machine a threaded OpenBLAS made each expm take 15-20 ms instead of
+# 0.03 ms (a paced session's skipped stretch is integrated by one).  Also in deploy/claddaemon@.service.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from .config import ConfigError, load_config  # noqa: E402
 
 EXIT_CODES = {
     0: "session completed",
