@@ -124,6 +124,11 @@ def restored_supervisor(cfg: Config, timing: Timing, u_max: float, model, info, 
 def config_from_dict(d: dict) -> Config:
     """A Config from Config.to_dict() output (e.g. the one stored in a session record)."""
     cfg = Config()
+    tr = d.get("transport") or {}
+    if tr.get("kind") == "serial" and (tr.get("pump"), tr.get("monitor")) == ("sim", "sim"):
+        # recorded before the serial transport took its devices from [transport] pump / monitor (it ignored
+        # them; "sim" was their default): the serial defaults, as that session ran
+        d = {**d, "transport": {**tr, "pump": "", "monitor": ""}}
     for section, table in d.items():
         for key, value in (table or {}).items():
             cfg.set(section, key, value, where="recorded config")

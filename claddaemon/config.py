@@ -56,20 +56,29 @@ class PumpCfg:
 @dataclasses.dataclass
 class TransportCfg:
     kind: str = "embedded"  # a registered transport: embedded | zenoh | serial (claddaemon.transports)
-    pump: str = "sim"  # embedded transport: the registered pump on the simulated bed (claddaemon.pumps)
-    monitor: str = "sim"  # embedded transport: the registered monitor on the simulated bed (claddaemon.monitors)
+    # the registered pump / monitor kinds (claddaemon.pumps / claddaemon.monitors); "" = the transport's
+    # default: embedded "sim" (the simulated bed's own), serial "ne1000" / "bisvista" (docs/architecture.md)
+    pump: str = ""
+    monitor: str = ""
     zenoh_connect: list = dataclasses.field(default_factory=list)  # e.g. ["tcp/127.0.0.1:7447"]
     zenoh_listen: list = dataclasses.field(default_factory=list)
     ctl_listen: list = dataclasses.field(default_factory=list)  # operator commands (claddaemon ctl); [] = off; e.g. ["tcp/127.0.0.1:7448"]
+    # serial devices: each kind's settings (claddaemon.devices.serial); a setting f of the pump kind is the
+    # key pump_<f>, of the monitor kind monitor_<f>, except the built-ins' own spellings below
     pump_port: str = ""
-    pump_baud: int = 19200
-    pump_address: int = 0
-    syringe_diameter_mm: float = 26.7
+    pump_baud: int = 0  # 0: the pump kind's default (ne1000: 19200)
+    pump_address: int = 0  # ne1000
+    syringe_diameter_mm: float = 26.7  # ne1000
     monitor_port: str = ""
-    monitor_baud: int = 57600
-    marker: str = "bsr"  # bsr | bis
-    monitor_channel: str = "combined"  # BIS Vista trend block: combined (channels 1+2) | ch1 | ch2
+    monitor_baud: int = 0  # 0: the monitor kind's default (bisvista: 57600)
+    marker: str = "bsr"  # bisvista: bsr | bis
+    monitor_channel: str = "combined"  # bisvista trend block: combined (channels 1+2) | ch1 | ch2
     wait_s: float = 10.0  # how long to wait for devices at start
+
+    def __post_init__(self):
+        #: other serial device kinds' pump_* / monitor_* keys, as given (not a field: they are the kinds' keys,
+        #: checked by serial_settings; Config.to_dict writes them into the transport table)
+        self.options: dict[str, Any] = {}
 
 
 @dataclasses.dataclass
@@ -117,7 +126,7 @@ CHOICES = {
     ("controller", "estimator"): ("filterpy", "steady"),
     ("pump", "on_exit"): ("stop", "hold"),
     ("transport", "kind"): lambda: _registered("transports"),
-    ("transport", "pump"): lambda: _registered("pumps"),
+    ("transport", "pump"): lambda: _registered("pumps"),  # or "" (the transport's default)
     ("transport", "monitor"): lambda: _registered("monitors"),
     ("transport", "marker"): ("bsr", "bis"),
     ("transport", "monitor_channel"): ("combined", "ch1", "ch2"),
@@ -138,14 +147,19 @@ def _registered(group: str) -> tuple[str, ...]:
 
 
 POSITIVE = {("session", "duration_min"), ("session", "Tu_s"), ("session", "u_max_mg_kg_min"),
-            ("pump", "concentration_mg_ml"), ("pump", "timeout_s"), ("transport", "pump_baud"),
-            ("transport", "monitor_baud"), ("transport", "syringe_diameter_mm"), ("transport", "wait_s")}
+            ("pump", "concentration_mg_ml"), ("pump", "timeout_s"), ("transport", "syringe_diameter_mm"),
+            ("transport", "wait_s")}
 #: upper bounds: beyond them a value cannot work (a seed SQLite cannot store, a schedule too large to allocate)
 MAXIMUM = {("session", "seed"): (2**63 - 1, "the largest seed a session record stores (2**63 - 1)"),
            ("session", "duration_min"): (10080.0, "7 days (10080 min)")}
 BED_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 NON_NEGATIVE = {("session", "Ty_s"), ("session", "V"), ("session", "seed"), ("controller", "rho"),
-                ("controller", "KI"), ("output", "status_every"), ("transport", "pump_address")}
+                ("controller", "KI"), ("output", "status_every"), ("transport", "pump_address"),
+                ("transport", "pump_baud"), ("transport", "monitor_baud")}
+#: keys whose "" means "the default" (the transport's pump / monitor kind)
+DEFAULT_OK = {("transport", "pump"), ("transport", "monitor")}
+#: [transport] keys of serial device kinds' settings that are not TransportCfg fields (kept in options)
+DEVICE_KEY = re.compile(r"^(pump|monitor)_[a-z][a-z0-9_]*$")
 
 
 @dataclasses.dataclass
@@ -166,14 +180,22 @@ class Config:
             return
         obj = getattr(self, section)
         fields = {f.name: f for f in dataclasses.fields(obj)}
+        if section == "transport" and key not in fields and DEVICE_KEY.match(key) and key in _device_keys():
+            # a setting of a registered serial device kind: checked by the chosen kind when the transport
+            # opens (serial_settings)
+            if not isinstance(value, (str, int, float, bool)):
+                raise ConfigError(f"{where}: [transport] {key} = {value!r}: expected a string, number or boolean")
+            obj.options[key] = value
+            return
         if key not in fields:
-            raise ConfigError(f"{where}: unknown key [{section}] {key!r}; allowed: {sorted(fields)}")
+            allowed = sorted(set(fields) | _device_keys()) if section == "transport" else sorted(fields)
+            raise ConfigError(f"{where}: unknown key [{section}] {key!r}; allowed: {allowed}")
         default = getattr(type(obj)(), key)
         v = _coerce(value, default, f"{where}: [{section}] {key}")
         choices = CHOICES.get((section, key))
         if callable(choices):
             choices = choices()
-        if choices and v not in choices:
+        if choices and v not in choices and not (v == "" and (section, key) in DEFAULT_OK):
             raise ConfigError(f"{where}: [{section}] {key} = {v!r}; allowed: {', '.join(choices)}")
         if (section, key) in POSITIVE and not v > 0:
             raise ConfigError(f"{where}: [{section}] {key} = {v!r}; must be > 0")
@@ -198,7 +220,63 @@ class Config:
         setattr(obj, key, v)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["transport"].update(self.transport.options)
+        return d
+
+
+def _device_keys() -> set[str]:
+    """The [transport] keys of every registered serial device kind's settings."""
+    from . import registry
+    from .devices.serial import SerialDeviceKind
+
+    out: set[str] = set()
+    for reg in (registry.PUMPS, registry.MONITORS):
+        try:
+            names = reg.names()
+        except registry.RegistryError as e:
+            raise ConfigError(str(e)) from None
+        for n in names:
+            kind = reg.get(n)
+            if isinstance(kind, SerialDeviceKind):
+                out.update(kind.config_keys())
+    return out
+
+
+def serial_settings(tr: TransportCfg, kind) -> Any:
+    """A serial device kind's Settings (claddaemon.devices.serial) from the [transport] keys.
+
+    Setting f is the key kind.key(f): a TransportCfg field (pump_baud / monitor_baud 0 = the kind's
+    default) or one kept in tr.options (typed like the Settings default), else the kind's default.
+    A bad value or a pump_* / monitor_* key that the chosen kind does not have is a ConfigError
+    naming the key.
+    """
+    keys = kind.config_keys()  # {key: field}
+    defaults = kind.Settings()
+    fields = {f.name for f in dataclasses.fields(tr)}
+    prefix = f"{kind.role}_"
+    unknown = sorted(k for k in tr.options if k.startswith(prefix) and k not in keys)
+    if unknown:
+        raise ConfigError(f"[transport] {unknown[0]}: the {kind.role} {kind.name!r} has no such setting; "
+                          f"its keys: {', '.join(keys)}")
+    given: dict[str, tuple[str, Any]] = {}  # field: (key, value)
+    for key, field in keys.items():
+        if key in fields:
+            v = getattr(tr, key)
+            if key in ("pump_baud", "monitor_baud") and v == 0:
+                continue
+            given[field] = (key, v)
+        elif key in tr.options:
+            given[field] = (key, _coerce(tr.options[key], getattr(defaults, field), f"[transport] {key}"))
+    try:
+        return kind.Settings(**{f: v for f, (_, v) in given.items()})
+    except (TypeError, ValueError) as e:
+        for field, (key, v) in given.items():  # name the key: the first value that is wrong on its own
+            try:
+                kind.Settings(**{field: v})
+            except (TypeError, ValueError) as e1:
+                raise ConfigError(f"[transport] {key} = {v!r} ({kind.name} {kind.role}): {e1}") from None
+        raise ConfigError(f"[transport] {kind.name} {kind.role} settings: {e}") from None
 
 
 FAULT_KEYS = {"kind", "t_start", "t_end", "value"}

@@ -63,10 +63,10 @@ async def open_zenoh(cfg: Config, stack: contextlib.AsyncExitStack, bed=None):
 
 async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None,
                       u_max: float | None = None):
-    """Daemon side over serial ports (NE-1000 pump, BIS Vista monitor).  With a SimBed
-    (`--sim --transport serial`) both devices are emulated on pseudo-terminals in this
-    process; without, the ports [transport] pump_port / monitor_port are opened.
-    See claddaemon/serial_transport.py."""
+    """Daemon side over serial ports: the serial device kinds [transport] pump / monitor (default
+    NE-1000, BIS Vista).  With a SimBed (`--sim --transport serial`) both devices are their kinds'
+    emulators on pseudo-terminals in this process; without, the ports [transport] pump_port /
+    monitor_port are opened.  See claddaemon/serial_transport/."""
     from .serial_transport import open_serial as _open_serial
 
     return await _open_serial(cfg, stack, bed, clock=clock, events=events, u_max=u_max)
@@ -81,7 +81,8 @@ async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, c
 async def embedded(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
     """In-process devices on the SimBed (--sim only); the pump and the monitor are the ones registered
     as [transport] pump / monitor (entry-point groups claddaemon.pumps / claddaemon.monitors), each
-    made by factory(cfg, eb) from the EmbeddedBed eb (its .bed, .pump, .monitor, .clock)."""
+    made by factory(cfg, eb) from the EmbeddedBed eb (its .bed, .pump, .monitor, .clock); "" = "sim", the
+    bed's own.  A serial device kind (claddaemon.devices.serial) is refused: it runs on the serial transport."""
     from adapters.embedded import EmbeddedBed
 
     from .config import ConfigError
@@ -90,13 +91,21 @@ async def embedded(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=N
 
     if bed is None:
         raise ConfigError("transport 'embedded' runs only with --sim (real devices need --transport zenoh or serial)")
+    from .devices.serial import SerialDeviceKind
+
     eb = EmbeddedBed(bed)
-    try:
-        pump = PUMPS.get(cfg.transport.pump)(cfg, eb)
-        monitor = MONITORS.get(cfg.transport.monitor)(cfg, eb)
-    except RegistryError as e:
-        raise ConfigError(f"[transport]: {e}") from None
-    return DeviceSet(monitor, pump, eb.clock, bed)
+    made = {}
+    for role, reg in (("pump", PUMPS), ("monitor", MONITORS)):
+        name = getattr(cfg.transport, role) or "sim"
+        try:
+            factory = reg.get(name)
+        except RegistryError as e:
+            raise ConfigError(f"[transport]: {e}") from None
+        if isinstance(factory, SerialDeviceKind):
+            raise ConfigError(f"[transport] {role} = {name!r} is a serial device: use it with [transport] kind = "
+                              "'serial' (with --sim: its emulator on a pseudo-terminal)")
+        made[role] = factory(cfg, eb)
+    return DeviceSet(made["monitor"], made["pump"], eb.clock, bed)
 
 
 async def zenoh_devices(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
@@ -107,7 +116,7 @@ async def zenoh_devices(cfg: Config, stack: contextlib.AsyncExitStack, session, 
 
 
 async def serial_devices(cfg: Config, stack: contextlib.AsyncExitStack, session, bed=None, clock=None, events=None):
-    """The serial transport (open_serial: NE-1000 pump, BIS Vista monitor) as a DeviceSet."""
+    """The serial transport (open_serial: the serial pump and monitor kinds) as a DeviceSet."""
     from .devices import DeviceSet
 
     return DeviceSet(*await open_serial(cfg, stack, bed, clock=clock, events=events, u_max=session.u_max), bed)

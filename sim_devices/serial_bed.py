@@ -1,7 +1,9 @@
-"""A SimBed behind an NE-1000 emulator and a BIS Vista emulator on pseudo-terminals.
+"""A SimBed behind a pump emulator and a monitor emulator on pseudo-terminals.
 
 `claddaemon --sim --transport serial` drives one SimBed through two virtual serial
-ports with the real drivers (adapters/ne1000/, adapters/bisvista.py):
+ports with the real drivers.  The emulators are the serial device kinds' (chosen by
+[transport] pump / monitor, claddaemon.devices.serial); below, the built-in NE-1000
+(adapters/ne1000/) and BIS Vista (adapters/bisvista/) ones:
 
 * pump: the NE1000Emulator's ``on_rate(mL/min)`` applies the rate to the bed
   (mg/min = mL/min x concentration) at the bed's current time, from the emulator
@@ -41,32 +43,40 @@ from typing import Any, Callable
 from adapters import bisvista as bv
 from adapters import ne1000
 from claddaemon.devices import MarkerSample, SimClock
+from claddaemon.devices.serial import EmulatorContext
 from sim_devices.bed import PUMP_FAULTS, SimBed
-from sim_devices.bisvista_emulator import BISVistaEmulator
-from sim_devices.ne1000_emulator import NE1000Emulator
 
 log = logging.getLogger("claddaemon.sim.serial_bed")
 
 DEVICES = ("pump", "monitor")
+#: the pump emulator method each of the bed's pump faults needs (claddaemon.devices.PUMP_FAULTS)
+PUMP_FAULT_METHODS = {"alarm": "raise_alarm", "no_reply": "set_silent", "mismatch": "set_rate_mismatch"}
 
 
 class SerialBed:
-    """One SimBed, its NE-1000 and BIS Vista emulators, and a fault schedule.
+    """One SimBed, its pump and monitor emulators on ptys, and a fault schedule.
 
-    bed: the SimBed; marker: "bsr" | "bis" (emulator's y mapping, as the driver's);
-    pump_address: 0-99; concentration_mg_ml: default the bed's; seed: emulators' fault RNG;
-    wait_s: how long (wall s) a scheduled vanish/reappear waits for the driver.
+    bed: the SimBed; pump_emulator / monitor_emulator: factories ``f(EmulatorContext) -> emulator``
+    (a serial device kind's emulator with its settings bound, claddaemon.devices.serial; the
+    built-in NE-1000 and BIS Vista ones are claddaemon/serial_transport/ne1000.py, bisvista.py);
+    concentration_mg_ml: default the bed's; seed: emulators' fault RNG; wait_s: how long (wall s)
+    a scheduled vanish/reappear waits for the driver.  ValueError if the bed has pump faults
+    ([sim] faults) the pump emulator cannot simulate.
     """
 
-    def __init__(self, bed, *, marker: str = "bsr", pump_address: int = 0,
+    def __init__(self, bed, *, pump_emulator: Callable, monitor_emulator: Callable,
                  concentration_mg_ml: float | None = None, seed: int = 0, wait_s: float = 10.0):
         self.bed = bed
         self.concentration = float(concentration_mg_ml or bed.concentration)
         self.wait_s = wait_s
         self._lock = threading.RLock()  # bed state: loop thread (advance) vs emulator thread (rate)
-        self.pump_emu = NE1000Emulator(pump_address, now_min=lambda: self.bed.t, on_rate=self._on_rate,
-                                       safe_clock_s=time.monotonic, seed=seed)
-        self.monitor_emu = BISVistaEmulator(marker, seed=seed)
+        self.pump_emu = pump_emulator(EmulatorContext(lambda: self.bed.t, self._on_rate, seed))
+        self.monitor_emu = monitor_emulator(EmulatorContext(lambda: self.bed.t, None, seed))
+        for f in bed.faults:
+            need = PUMP_FAULT_METHODS.get(f.kind)
+            if need and not hasattr(self.pump_emu, need):
+                raise ValueError(f"[sim] faults: the pump emulator {type(self.pump_emu).__name__} cannot simulate "
+                                 f"{f.kind!r} (it has no {need}())")
         self.clock = SerialBedClock(self)
         self.pump_driver = None
         self.monitor_driver = None
@@ -109,16 +119,16 @@ class SerialBed:
 
     @property
     def pump_port(self) -> str:
-        """The NE-1000's stable port path (a symlink to the pty)."""
+        """The pump emulator's port path (the NE-1000's: a stable symlink to the pty)."""
         return self.pump_emu.port
 
     @property
     def monitor_port(self) -> str:
-        """The BIS Vista's stable port path (a symlink to the pty)."""
+        """The monitor emulator's port path (the BIS Vista's: a stable symlink to the pty)."""
         return self.monitor_emu.port
 
     def attach(self, pump=None, monitor=None) -> None:
-        """Give the drivers (NE1000Pump, BISVistaMonitor) so scheduled outages can wait for them."""
+        """Give the drivers (e.g. NE1000Pump, BISVistaMonitor) so scheduled outages can wait for them."""
         if pump is not None:
             self.pump_driver = pump
         if monitor is not None:
@@ -139,7 +149,7 @@ class SerialBed:
         active = {f.kind: f for f in self.bed.faults if f.kind in PUMP_FAULTS and f.active(t)}
         emu = self.pump_emu
         a = active.get("alarm")
-        if a is not None and emu.alarm is None:
+        if a is not None and getattr(emu, "alarm", None) is None:
             code = "S" if a.value is None else str(a.value)
             emu.raise_alarm(code if code in ne1000.ALARM_CODES else "S")
         silent = "no_reply" in active

@@ -97,12 +97,146 @@ def counting_pump(cfg, eb):
     return CountingPump(eb.pump)
 '''
 
+SERIAL_PUMP = '''
+"""A third party's serial pump: a toy line protocol, its driver and its emulator on a pty.
+
+Host -> pump, one ASCII line per request, CR-terminated: "RAT <mL/min>" (run at that rate), "STP"
+(stop), "STA" (status).  Pump -> host: "OK <mL/min> <mL infused>".  The driver rounds rates to
+the pump's resolution (a setting of this kind: [transport] pump_resolution_ml_min).
+"""
+import asyncio
+import dataclasses
+import os
+import select
+import threading
+import tty
+
+import serial
+
+from claddaemon.devices import DeviceError, DeviceTimeout, PumpStatus
+from claddaemon.devices.serial import SerialDeviceKind
+
+LINES = []  # every request line the emulators received
+
+
+@dataclasses.dataclass(frozen=True)
+class ToySettings:
+    port: str = ""
+    baud: int = 9600
+    resolution_ml_min: float = 0.0001
+
+    def __post_init__(self):
+        if not self.resolution_ml_min > 0:
+            raise ValueError(f"resolution must be > 0 mL/min, got {self.resolution_ml_min!r}")
+
+
+class ToyPump:
+    """The driver: pyserial, one request and its reply at a time, in a worker thread."""
+
+    def __init__(self, s, link):
+        self.port, self.baud, self.res = link.port, s.baud, s.resolution_ml_min
+        self.conc = link.cfg.pump.concentration_mg_ml
+        self.now = link.now_min
+        self.connected, self.link_losses = False, 0
+        self._ser = None
+        self._lock = threading.Lock()
+
+    async def open(self):
+        try:
+            self._ser = await asyncio.to_thread(serial.Serial, self.port, self.baud, timeout=2.0)
+        except (OSError, serial.SerialException) as e:
+            raise DeviceError(f"cannot open {self.port}: {e}") from None
+        self.connected = True
+        await self.status()
+
+    async def close(self):
+        if self._ser is not None:
+            self._ser.close()
+            self._ser, self.connected = None, False
+
+    def _ask(self, line):
+        with self._lock:
+            self._ser.write(line.encode() + b"\\r")
+            reply = self._ser.read_until(b"\\r")
+        if not reply.endswith(b"\\r"):
+            raise DeviceTimeout(f"no reply to {line!r} on {self.port}")
+        word, rate, vol = reply.decode().split()
+        if word != "OK":
+            raise DeviceError(f"pump refused {line!r}: {reply!r}")
+        return PumpStatus(float(rate) * self.conc, float(vol), float(rate) > 0, None, self.now())
+
+    async def set_rate(self, rate):
+        ml = round(rate / self.conc / self.res) * self.res
+        return await asyncio.to_thread(self._ask, f"RAT {ml:.6f}" if ml > 0 else "STP")
+
+    async def stop(self):
+        return await asyncio.to_thread(self._ask, "STP")
+
+    async def status(self):
+        return await asyncio.to_thread(self._ask, "STA")
+
+
+class ToyEmulator:
+    """The pump on a pty: integrates the infused volume on the bed's clock, reports rate changes."""
+
+    def __init__(self, now_min, on_rate):
+        self.now_min, self.on_rate = now_min, on_rate
+        self.rate = self.volume = 0.0
+        self.t = None
+
+    def start(self):
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.port = os.ttyname(self._slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(2.0)
+        os.close(self._master)
+        os.close(self._slave)
+
+    def _run(self):
+        buf = b""
+        while not self._stop.is_set():
+            if not select.select([self._master], [], [], 0.05)[0]:
+                continue
+            buf += os.read(self._master, 1024)
+            while b"\\r" in buf:
+                line, buf = buf.split(b"\\r", 1)
+                os.write(self._master, self._handle(line.decode().strip()).encode() + b"\\r")
+
+    def _handle(self, line):
+        LINES.append(line)
+        now = self.now_min()
+        self.volume += self.rate * (now - self.t) if self.t is not None else 0.0
+        self.t = now
+        cmd, _, arg = line.partition(" ")
+        if cmd in ("RAT", "STP"):
+            new = float(arg) if cmd == "RAT" else 0.0
+            if new != self.rate:
+                self.rate = new
+                if self.on_rate is not None:
+                    self.on_rate(new)
+        elif cmd != "STA":
+            return "ERR 0 0"
+        return f"OK {self.rate:.6f} {self.volume:.6f}"
+
+
+TOY = SerialDeviceKind("toy", "pump", ToySettings, lambda s, link: ToyPump(s, link),
+                       lambda s, ctx: ToyEmulator(ctx.now_min, ctx.on_rate), label="toy pump")
+'''
+
 ENTRY_POINTS = """\
 [claddaemon.controllers]
 pctl = claddaemon_testplugin:PCTL
 
 [claddaemon.pumps]
 counting = claddaemon_testplugin:counting_pump
+toy = claddaemon_testserial:TOY
 """
 
 
@@ -110,6 +244,7 @@ counting = claddaemon_testplugin:counting_pump
 def plugin(tmp_path, monkeypatch):
     """claddaemon_testplugin 'installed' in tmp_path (module + dist-info), on sys.path for this test."""
     (tmp_path / "claddaemon_testplugin.py").write_text(PLUGIN)
+    (tmp_path / "claddaemon_testserial.py").write_text(SERIAL_PUMP)
     di = tmp_path / "claddaemon_testplugin-0.1.dist-info"
     di.mkdir()
     (di / "METADATA").write_text("Metadata-Version: 2.1\nName: claddaemon-testplugin\nVersion: 0.1\n")
@@ -119,6 +254,7 @@ def plugin(tmp_path, monkeypatch):
     yield tmp_path
     monkeypatch.undo()
     sys.modules.pop("claddaemon_testplugin", None)
+    sys.modules.pop("claddaemon_testserial", None)
     registry.refresh()
 
 
@@ -145,7 +281,7 @@ def test_unknown_kinds_are_clear_errors():
         Config().set("session", "controller", "mpc")
     with pytest.raises(ValueError, match="unknown controller kind 'mpc'; registered: ilqg, lqg, pid"):
         ControllerDesign("mpc")
-    with pytest.raises(ConfigError, match="pump = 'counting'; allowed: sim"):
+    with pytest.raises(ConfigError, match="pump = 'counting'; allowed: ne1000, sim"):
         Config().set("transport", "pump", "counting")
     cfg = Config()
     cfg.output.sinks = ["record", "nope"]
@@ -204,3 +340,46 @@ def test_a_stale_egg_info_first_on_sys_path_does_not_hide_the_built_ins(tmp_path
     finally:
         monkeypatch.undo()
         registry.refresh()
+
+
+def test_a_plugin_serial_pump_runs_a_serial_session_on_its_emulator(plugin):
+    """A serial pump kind of a test package (a toy line protocol: driver + emulator on a real pty),
+    chosen by [transport] pump with its own setting, next to the built-in BIS Vista monitor."""
+    import claddaemon_testserial as ts
+
+    ts.LINES.clear()
+    cfg = _cfg("pid", kind="serial", pump="toy", pump_resolution_ml_min=0.0001)
+    cfg.set("session", "duration_min", 20.0)
+    code, s = asyncio.run(run_session(cfg, sim=True, quiet=True))
+    assert code == 0 and s["transport"] == "serial" and s["ticks"] == 240
+    commands = [ln for ln in ts.LINES if ln.startswith(("RAT", "STP"))]
+    assert len(commands) >= 240  # every tick's rate went over the pty to the toy pump (and the exit stop)
+    assert any(ln.startswith("RAT") for ln in commands) and s["dose_mg"] > 0
+    assert s["inacc"] < 10.0  # closed loop through the plug-in pump and the BIS Vista emulator
+
+    # its setting is validated by the kind and named in the error; a key it does not have is named too
+    bad = _cfg("pid", kind="serial", pump="toy", pump_resolution_ml_min=-1)
+    with pytest.raises(ConfigError, match=r"\[transport\] pump_resolution_ml_min = -1.0 \(toy pump\): resolution "
+                                          r"must be > 0"):
+        asyncio.run(run_session(bad, sim=True, quiet=True))
+    with pytest.raises(ConfigError, match=r"unknown key \[transport\] 'pump_nozzle'; allowed: .*'pump_resolution_ml_min'"):
+        Config().set("transport", "pump_nozzle", 3)
+    other = _cfg("pid", kind="serial", pump_resolution_ml_min=0.001)  # the default pump is the NE-1000
+    with pytest.raises(ConfigError, match=r"pump_resolution_ml_min: the pump 'ne1000' has no such setting; its keys: "
+                                          r"pump_port, pump_baud, pump_address, syringe_diameter_mm"):
+        asyncio.run(run_session(other, sim=True, quiet=True))
+    # a serial kind is not a simulated bed's pump, nor the bed's own pump a serial device
+    with pytest.raises(ConfigError, match="pump = 'toy' is a serial device: use it with \\[transport\\] kind = 'serial'"):
+        asyncio.run(run_session(_cfg("pid", pump="toy"), sim=True, quiet=True))
+    with pytest.raises(ConfigError, match="pump = 'counting' is not a serial pump; .* use one of: ne1000, toy"):
+        asyncio.run(run_session(_cfg("pid", kind="serial", pump="counting"), sim=True, quiet=True))
+
+    # the daemon's command line and TOML spell it the same way
+    conf = plugin / "toy.toml"
+    conf.write_text('[transport]\nkind = "serial"\npump = "toy"\npump_resolution_ml_min = 0.0001\n')
+    out = plugin / "toy.json"
+    r = subprocess.run([sys.executable, "-m", "claddaemon.cli", "--sim", "--config", str(conf), "--speed", "max",
+                        "--duration", "10", "-q", "--summary-json", str(out)], capture_output=True, text=True,
+                       timeout=120, env={**__import__("os").environ, "PYTHONPATH": str(plugin)})
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["ticks"] == 120

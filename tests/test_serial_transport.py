@@ -25,7 +25,8 @@ def _cfg(**kw) -> Config:
             "transport": ("transport", "kind"), "marker": ("transport", "marker"), "record": ("output", "record"),
             "speed": ("session", "speed"), "commands": ("sim", "commands"), "patient": ("session", "patient"),
             "pump_port": ("transport", "pump_port"), "monitor_port": ("transport", "monitor_port"),
-            "wait_s": ("transport", "wait_s"), "seed": ("session", "seed")}
+            "wait_s": ("transport", "wait_s"), "seed": ("session", "seed"), "pump": ("transport", "pump"),
+            "monitor": ("transport", "monitor"), "pump_address": ("transport", "pump_address")}
     base.update({keys[k]: v for k, v in kw.items()})
     for (sec, key), v in base.items():
         cfg.set(sec, key, v)
@@ -204,7 +205,7 @@ def test_simbed_faults_act_the_same_over_serial(tmp_path):
 def test_safe_mode_keepalive_runs_on_wall_time_during_a_lock_step_stall(beds, monkeypatch, tmp_path):
     """Lock-step ticks come every ~2 ms, but if the loop stalls (here: 2.5 s wall inside one
     advance_to) the driver's keep-alive still feeds the pump's wall-clock watchdog (SAF 2 s)."""
-    monkeypatch.setattr(serial_transport, "SAFE_MODE_S", 2)
+    monkeypatch.setattr(serial_transport.ne1000, "SAFE_MODE_S", 2)  # the NE-1000 kind's (serial_transport/ne1000.py)
 
     async def stall(sb):
         await asyncio.sleep(2.5)
@@ -275,3 +276,38 @@ def test_vista_period_choice():
     assert serial_transport.vista_period_s(5.0) == 5
     assert serial_transport.vista_period_s(1.0) == 1
     assert serial_transport.vista_period_s(2.0) == 1
+
+
+# --------------------------------------------------------------------------- device kinds by name
+
+
+def test_the_default_serial_devices_are_the_registered_ne1000_and_bisvista():
+    """[transport] pump / monitor "" on the serial transport = the NE-1000 and BIS Vista kinds (entry points
+    ne1000 / bisvista); their settings' defaults are the configuration's documented ones."""
+    from claddaemon.config import serial_settings
+    from claddaemon.devices.serial import SerialDeviceKind
+    from claddaemon.registry import MONITORS, PUMPS
+
+    cfg = _cfg()
+    pk, mk = serial_transport.device_kind(cfg, "pump"), serial_transport.device_kind(cfg, "monitor")
+    assert isinstance(pk, SerialDeviceKind) and pk is PUMPS.get("ne1000") and mk is MONITORS.get("bisvista")
+    p, m = serial_settings(cfg.transport, pk), serial_settings(cfg.transport, mk)
+    assert (p.baud, p.address, p.syringe_diameter_mm) == (19200, 0, cfg.transport.syringe_diameter_mm)
+    assert (m.baud, m.marker, m.channel) == (57600, cfg.transport.marker, cfg.transport.monitor_channel)
+    for key, v in (("pump_port", "/dev/ttyUSB0"), ("pump_baud", 9600), ("pump_address", 7),
+                   ("syringe_diameter_mm", 14.57)):
+        cfg.set("transport", key, v)
+    cfg.set("transport", "monitor_channel", "ch2")
+    p, m = serial_settings(cfg.transport, pk), serial_settings(cfg.transport, mk)
+    assert (p.port, p.baud, p.address, p.syringe_diameter_mm) == ("/dev/ttyUSB0", 9600, 7, 14.57)
+    assert (m.baud, m.channel) == (57600, "ch2")
+
+
+def test_a_bad_serial_device_setting_is_a_config_error_naming_the_key():
+    with pytest.raises(ConfigError, match=r"\[transport\] pump_address = 120 \(ne1000 pump\): address must be 0-99"):
+        _run(_cfg(pump_address=120))
+    with pytest.raises(ConfigError, match=r"\[transport\] monitor = 'sim' is not a serial monitor; .*use one of: "
+                                          r"bisvista"):
+        _run(_cfg(monitor="sim"))
+    with pytest.raises(ConfigError, match=r"monitor = 'ne1000'; allowed: bisvista, sim"):
+        _cfg(monitor="ne1000")  # a pump kind is not a monitor

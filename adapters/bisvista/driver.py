@@ -210,6 +210,11 @@ class BISVistaMonitor(MarkerSource):
         pv = self._latest_vars
         return None if pv is None else pv.trend(self.channel)
 
+    @property
+    def link_losses(self) -> int:
+        """Links lost so far (the stats' disconnects), as every serial driver reports them."""
+        return self.stats["disconnects"]
+
     def device_info(self) -> dict | None:
         """What the monitor says about itself (DSC info, impedances, host settings, body
         variant) from the latest 0x34/0x35, or None before the first."""

@@ -1,17 +1,22 @@
-"""The serial transport: NE-1000 pump + BIS Vista monitor on RS-232 ports (real or virtual).
+"""The serial transport: a serial pump + a serial monitor on RS-232 ports (real or virtual).
+
+The devices are serial device kinds (claddaemon.devices.serial.SerialDeviceKind) found by name in
+the registries: ``[transport] pump`` (entry-point group claddaemon.pumps, default ``ne1000``:
+claddaemon/serial_transport/ne1000.py) and ``[transport] monitor`` (claddaemon.monitors, default
+``bisvista``: claddaemon/serial_transport/bisvista.py).  Each kind owns its settings (the
+[transport] keys ``pump_port``, ``pump_baud``, ...), its driver and, for ``--sim``, its emulator.
 
 `claddaemon --transport serial --pump-port /dev/ttyUSB0 --monitor-port /dev/ttyUSB1`
 drives real devices; with `--sim` a SerialBed (sim_devices/serial_bed.py) serves the
-simulated patient through an NE-1000 emulator and a BIS Vista emulator on
-pseudo-terminals, and the same drivers talk to them over real pyserial ports.
+simulated patient through the two kinds' emulators on pseudo-terminals, and the same
+drivers talk to them over real pyserial ports.
 
 What the loop gets:
 
-* :class:`SerialPump` - an NE1000Pump (safe mode, SAF 10 s, driver-owned keep-alive);
-* :class:`SerialMonitor` - a BISVistaMonitor (marker from [transport] marker:
-  y = BSR/100 or 1 - BIS/100, read from the [transport] monitor_channel trend block); in
-  sim the sample time is the bed's time of that sample (the emulator's sample_time side
-  channel: a Vista sends no time stamp), for real devices the daemon's clock;
+* :class:`SerialPump` - the pump kind's driver with link supervision;
+* :class:`SerialMonitor` - the monitor kind's driver with link supervision; in sim the
+  sample time is the bed's time of that sample (the emulator's sample_time side channel:
+  a Vista sends no time stamp), for real devices the daemon's clock;
 * the SerialBed's clock (sim) or None (real devices).
 
 The two wrappers add link supervision: each tick they compare the driver's link
@@ -29,26 +34,26 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
-import math
 import time
-from typing import Callable
 
 from claddaemon.devices import DeviceDisconnected, DeviceError, MarkerSample, MarkerSource, Pump, PumpStatus
+from claddaemon.devices.serial import SerialDeviceKind, SerialLink
 
-from .config import Config, ConfigError
+from ..config import Config, ConfigError, serial_settings
 
 log = logging.getLogger("claddaemon.serial")
 
-#: NE-1000 safe-mode time-out n (s): the pump stops with alarm T after n s without a
-#: valid packet; the driver polls every n/2 s.  (our choice, see docs/protocols.md)
-SAFE_MODE_S = 10
-#: extra attempts per pump exchange after a time-out / corrupt reply / ?COM
-PUMP_RETRIES = 2
-#: request periods (s): the public reader's choices (the request itself has no period field)
-VISTA_PERIODS_S = (1, 5, 60, 300)
+# the built-in kinds' constants, where they were before the kinds had modules of their own
+from .bisvista import VISTA_PERIODS_S, vista_period_s  # noqa: E402,F401
+from .ne1000 import PUMP_RETRIES, SAFE_MODE_S  # noqa: E402,F401
+
 #: wall s between device open attempts while waiting [transport] wait_s
 OPEN_RETRY_S = 0.5
+#: each transport's device kinds when [transport] pump / monitor is "" (the default)
+DEFAULT_KINDS = {"pump": "ne1000", "monitor": "bisvista"}
+
 
 class SessionTime:
     """Session time (min) for the drivers' time stamps: the daemon clock's now(); 0.0 before
@@ -101,7 +106,7 @@ class _LinkWatch:
 
 
 class SerialPump(Pump):
-    """The loop's Pump: an NE1000Pump with link supervision (see module doc)."""
+    """The loop's Pump: a serial pump driver with link supervision (see module doc)."""
 
     def __init__(self, driver, events=None):
         self.driver = driver
@@ -130,7 +135,7 @@ class SerialPump(Pump):
         await self.driver.open()
 
     def _report_identity(self) -> None:
-        """One event with the pump's VER reply (NE1000Pump.version), at the first command."""
+        """One event with the pump's identity (its driver's ``version``, e.g. the NE-1000's VER reply), at the first command."""
         self._identity_sent = True
         v = getattr(self.driver, "version", None)
         if v is not None and self.link.sink is not None:
@@ -151,7 +156,7 @@ class SerialPump(Pump):
 
 
 class SerialMonitor(MarkerSource):
-    """The loop's MarkerSource: a BISVistaMonitor with link supervision (see module doc)."""
+    """The loop's MarkerSource: a serial monitor driver with link supervision (see module doc)."""
 
     def __init__(self, driver, events=None):
         self.driver = driver
@@ -166,7 +171,7 @@ class SerialMonitor(MarkerSource):
 
     def latest(self) -> MarkerSample | None:
         d = self.driver
-        self.link.observe(self, d.connected, d.stats.get("disconnects", 0))
+        self.link.observe(self, d.connected, getattr(d, "link_losses", 0))
         if not self._identity_sent:
             self._report_identity()
         return d.latest()
@@ -188,18 +193,6 @@ class SerialMonitor(MarkerSource):
         return await self.driver.wait_seq(seq, timeout)
 
 
-def vista_period_s(ty_s: float) -> int:
-    """The Vista streaming period (s) to request for a monitor period T_y (s).
-
-    T_y itself if the Vista offers it, else the fastest (1 s): the loop takes the latest
-    sample at each tick.
-    """
-    for p in VISTA_PERIODS_S:
-        if abs(ty_s - p) < 1e-9:
-            return p
-    return 1
-
-
 async def _open_with_retry(dev, what: str, wait_s: float) -> None:
     """open() until it succeeds or wait_s (wall s) has passed; the last error names the device."""
     deadline = time.monotonic() + wait_s
@@ -216,86 +209,100 @@ async def _open_with_retry(dev, what: str, wait_s: float) -> None:
             await asyncio.sleep(OPEN_RETRY_S)
 
 
+def device_kind(cfg: Config, role: str) -> SerialDeviceKind:
+    """The serial device kind named by [transport] pump / monitor ("" = the default: ne1000, bisvista)."""
+    from claddaemon.registry import MONITORS, PUMPS, RegistryError
+
+    reg = PUMPS if role == "pump" else MONITORS
+    name = getattr(cfg.transport, role) or DEFAULT_KINDS[role]
+    try:
+        kind = reg.get(name)
+    except RegistryError as e:
+        raise ConfigError(f"[transport] {role}: {e}") from None
+    if not isinstance(kind, SerialDeviceKind) or kind.role != role:
+        serial = [n for n in reg.names() if isinstance(reg.get(n), SerialDeviceKind) and reg.get(n).role == role]
+        raise ConfigError(f"[transport] {role} = {name!r} is not a serial {role}; with [transport] kind = 'serial' "
+                          f"use one of: {', '.join(serial)}")
+    return kind
+
+
 async def open_serial(cfg: Config, stack: contextlib.AsyncExitStack, bed=None, clock=None, events=None,
                       u_max: float | None = None):
     """(monitor, pump, sim_clock) over serial ports; sim_clock None for real devices.
 
-    ``u_max`` (mg/min, the session's) picks the pump's pinned rate unit (NE1000Pump).
+    The pump and the monitor are the serial device kinds [transport] pump / monitor
+    (device_kind), each with its settings from [transport] (config.serial_settings).
+    ``u_max`` (mg/min, the session's) goes to the pump driver (the NE-1000 pins its rate unit).
 
-    With a SimBed (`--sim`) both devices are emulated on ptys (SerialBed) and driven in
-    lock-step by the returned clock.  ``clock`` is the daemon's Clock for the drivers'
-    time stamps (real devices); ``events(level, kind, message, data)`` receives link
+    With a SimBed (`--sim`) both devices are the kinds' emulators on ptys (SerialBed),
+    driven in lock-step by the returned clock.  ``clock`` is the daemon's Clock for the
+    drivers' time stamps (real devices); ``events(level, kind, message, data)`` receives link
     lost/restored events (the session record).
     Everything opened is closed by ``stack`` (drivers before emulators).
     """
-    from adapters.bisvista import BISVistaMonitor
-    from adapters.ne1000 import NE1000Pump
-
     tr = cfg.transport
+    kinds = {role: device_kind(cfg, role) for role in ("pump", "monitor")}
+    settings = {role: serial_settings(tr, k) for role, k in kinds.items()}
+    pk, mk = kinds["pump"], kinds["monitor"]
     if cfg.output.capture:  # before any port opens: every byte of both links is recorded
-        from .capture import CaptureError, capturing
+        from ..capture import CaptureError, capturing
 
         try:
             cap = stack.enter_context(capturing(cfg.output.capture, note="claddaemon session"))
         except CaptureError as e:
             raise ConfigError(str(e)) from None
         log.info("serial transport: capturing both links to %s", cap.path)
-    conc = cfg.pump.concentration_mg_ml
-    ty_s = cfg.session.Ty_s or cfg.session.Tu_s
-    period = vista_period_s(ty_s)
-    timeout_s = max(0.05, cfg.pump.timeout_s / (PUMP_RETRIES + 1))
     sim_clock = None
     if bed is not None:
         from sim_devices.serial_bed import SerialBed
 
-        sb = SerialBed(bed, marker=tr.marker, pump_address=tr.pump_address, concentration_mg_ml=conc,
-                       seed=cfg.session.seed, wait_s=tr.wait_s)
+        emus = {}
+        for role, k in kinds.items():
+            if k.emulator is None:
+                raise ConfigError(f"[transport] {role} = {k.name!r} has no emulator: --sim cannot simulate it")
+            emus[role] = functools.partial(k.emulator, settings[role])
+        try:
+            sb = SerialBed(bed, pump_emulator=emus["pump"], monitor_emulator=emus["monitor"],
+                           concentration_mg_ml=cfg.pump.concentration_mg_ml, seed=cfg.session.seed, wait_s=tr.wait_s)
+        except ValueError as e:  # e.g. [sim] faults the pump's emulator cannot simulate
+            raise ConfigError(str(e)) from None
         sb.start()
         stack.callback(sb.stop)
         for hook in bed.device_hooks:  # run_session(bed_hooks=...): tests' and benchmarks' fault schedules
             hook(sb)
-        pump_port, monitor_port = sb.pump_port, sb.monitor_port
-        pump_time: Callable[[], float] = lambda: bed.t  # noqa: E731
-        mon_time: Callable[[], float] = lambda: bed.t  # noqa: E731 - fallback for an unknown seq
-        sample_time = sb.monitor_emu.sample_time  # the simulated sample's own time (no wire field)
+        ports = {"pump": sb.pump_port, "monitor": sb.monitor_port}
+        now = {"pump": lambda: bed.t, "monitor": lambda: bed.t}  # monitor: fallback for an unknown seq
+        sample_time = getattr(sb.monitor_emu, "sample_time", None)  # the simulated sample's own time (no wire field)
         sim_clock = sb.clock
     else:
-        if not tr.pump_port or not tr.monitor_port:
-            raise ConfigError("transport 'serial' needs [transport] pump_port and monitor_port "
+        missing = [k.key("port") for role, k in kinds.items() if not settings[role].port]
+        if missing:
+            raise ConfigError(f"transport 'serial' needs [transport] {' and '.join(missing)} "
                               "(--pump-port DEV --monitor-port DEV), or --sim for virtual ports")
-        if period != round(ty_s):
-            log.warning("T_y = %g s is not a Vista period %s: requesting %d s, using the latest sample "
-                        "each tick", ty_s, VISTA_PERIODS_S, period)
-        pump_port, monitor_port = tr.pump_port, tr.monitor_port
+        ports = {role: settings[role].port for role in kinds}
         if clock is None:
             raise ConfigError("transport 'serial' with real devices needs the daemon clock")
-        pump_time = mon_time = SessionTime(clock)
+        now = {"pump": SessionTime(clock), "monitor": SessionTime(clock)}
         sample_time = None
-    try:
-        pump_drv = NE1000Pump(pump_port, tr.pump_baud, tr.pump_address, concentration_mg_ml=conc,
-                              syringe_diameter_mm=tr.syringe_diameter_mm, safe_mode_s=SAFE_MODE_S,
-                              timeout_s=timeout_s, retries=PUMP_RETRIES, clock=pump_time, u_max_mg_min=u_max,
-                              events=events)
-    except ValueError as e:  # e.g. a u_max no rate unit of the pump can hold
-        raise ConfigError(f"NE-1000 pump on {pump_port}: {e}") from None
-    mon_drv = BISVistaMonitor(monitor_port, tr.monitor_baud, tr.marker, period, channel=tr.monitor_channel,
-                              now_min=mon_time, sample_time=sample_time, open_timeout_s=min(2.0, tr.wait_s))
-    pump, monitor = SerialPump(pump_drv, events), SerialMonitor(mon_drv, events)
-    try:
-        await _open_with_retry(pump_drv, f"NE-1000 pump on {pump_port}", tr.wait_s)
-    except DeviceError:
-        await pump_drv.close()
-        raise
-    stack.push_async_callback(pump_drv.close)
-    try:
-        await _open_with_retry(mon_drv, f"BIS Vista on {monitor_port}", tr.wait_s)
-    except DeviceError:
-        await mon_drv.close()
-        raise
-    stack.push_async_callback(mon_drv.close)
+    drivers = {}
+    for role, k in kinds.items():
+        link = SerialLink(ports[role], cfg, now[role], events=events, u_max=u_max,
+                          sample_time=sample_time if role == "monitor" else None, sim=bed is not None)
+        try:
+            drivers[role] = k.driver(settings[role], link)
+        except ValueError as e:  # e.g. a u_max no rate unit of the pump can hold
+            raise ConfigError(f"{k.label} {role} on {ports[role]}: {e}") from None
+    for role, k in kinds.items():
+        drv = drivers[role]
+        try:
+            await _open_with_retry(drv, f"{k.label} {role} on {ports[role]}", tr.wait_s)
+        except DeviceError:
+            await drv.close()
+            raise
+        stack.push_async_callback(drv.close)
     if bed is not None:
-        sb.attach(pump=pump_drv, monitor=mon_drv)
-    log.info("serial transport: pump %s (%d baud, addr %d, safe mode %d s), monitor %s (%d baud, marker %s, "
-             "period %d s)%s", pump_port, tr.pump_baud, tr.pump_address, SAFE_MODE_S, monitor_port,
-             tr.monitor_baud, tr.marker, period, " [simulated]" if bed is not None else "")
-    return monitor, pump, sim_clock
+        sb.attach(pump=drivers["pump"], monitor=drivers["monitor"])
+    log.info("serial transport: pump %s on %s (%s), monitor %s on %s (%s)%s", pk.label, ports["pump"],
+             pk.describe(settings["pump"]), mk.label, ports["monitor"], mk.describe(settings["monitor"]),
+             " [simulated]" if bed is not None else "")
+    return SerialMonitor(drivers["monitor"], events), SerialPump(drivers["pump"], events), sim_clock
