@@ -35,8 +35,46 @@ After each session the invariants are checked from the SQLite session record alo
 recorded config; see check_session and docs/safety.md, "Integration and soak tests"): rate and dose limits, no
 increase without a valid marker, the defined response to every injected fault at the predicted tick, everything
 recorded before a kill still there, clean exits; and the closed loop's outcome (no numerical blow-up kept in auto,
-no long under- or overdose in auto).  The last line printed is
-exactly `sessions=<n> sim_hours=<h> faults=<f> violations=<v>`; the exit status is 1 if v > 0.
+no long under- or overdose in auto).  For every session, also: the dose total within 0.5 % of delivered (the
+summary's dose_mg, the supervisor's account, against delivered_mg, the pump's own volume read-back).
+
+Paced sessions.  Every P-th session (default P = 3, starting with session 2; --paced-every) runs paced at 600x,
+1000x or 2000x instead of lock-step, with what only wall-clock pacing can show: 1-3 SIGSTOP stalls of 0.2-1 s
+(the loop misses its deadlines, skips ticks, and the pump runs on), 1-2 SIGKILLs at random ticks with a 0.2-1 s
+down time before the restart (the session clock runs on while the daemon is down: at 600x a restart's start-up
+of a few seconds is tens of simulated minutes), maybe a SIGTERM; over zenoh, a kill and restart of the bed
+server (sim_devices/soak_bed.py): the daemon loses its devices (exit 3), both restart, the new bed starts from
+t = 0 and the daemon must raise ALARM_HIGH `device_restarted` and hold the last rate in manual.  Which ticks a
+paced daemon runs depends on the machine's load, so the per-tick oracle does not apply; the paced checker
+(_check_paced) asserts what holds whatever the timing: k rises strictly from 0 and every gap is a skip the
+daemon logged ("overrun ... skipping to tick K") or a restart (no tick lost or duplicated); everything recorded
+before an interruption is still there; every resume comes back in hold at the last rate (the fall-back, if the
+grace period ran out while the daemon was down; never auto, never a higher rate); one induction per patient;
+u_max; the dose account continuous with the read-back rates over every gap, the session limit exact and the
+rolling-hour limit to one tick at u_max (the supervisor's hour ring holds a gap's dose in T_u pieces); no
+increase with an invalid marker or in hold/fall-back, bumpless re-engage; the exit state; ends_once; exit 0,
+or 5 with an overrun recorded (a stalled or load-slowed paced run ran to its end without every tick, which
+the daemon reports as exit 5, never 0); exit 3 for the run whose bed died.  The injected device faults and
+commands still run in paced sessions (the daemon handles them under the invariants above), but their
+tick-exact responses are not predicted.
+
+A bed restart relaxes, from the first tick under the new bed: the dose-vs-delivered check (the new pump counts
+its volume from 0); the exit state of the run that lost its bed (its pump_fault "could not put the pump in its
+exit state" is right: the device was gone); and instead of the closed loop's invariants the checker expects
+exactly one ALARM_HIGH device_restarted at that tick and manual, at no more than the last rate, on every tick
+after it: no closed loop on the new patient's marker.  So that nothing else moves the mode, the generator drops
+the faults and commands of that session from a minute before the restart on.
+
+Pump time-outs.  The zenoh sessions' `[pump] timeout_s` is 0.5 s (ZENOH_PUMP_TIMEOUT_S); each tick of an
+injected no-reply window costs that much wall time in lock-step.  Measured pump reply times in a lock-step
+zenoh session while the full test suite ran: p50 0.7 ms, p99.9 6.9 ms, max 8.3 ms (1441 requests); the 0.25 s
+of before still timed out 2-3 times per loaded 24-h session.  A time-out outside an injected window is still a
+real pump fault the daemon must handle like an injected one: the per-tick checks (failure count, no retry at a
+higher rate, the pump_fault alarm, the latch to stopped) hold at every pump event, injected or not, so such a
+time-out is counted (unplanned_pump_timeouts) and not a violation; any other pump event outside a window is.
+
+The last line printed is exactly `sessions=<n> sim_hours=<h> faults=<f> violations=<v>` (faults: the injected
+windows with a checked response, lock-step sessions); the exit status is 1 if v > 0.
 """
 
 from __future__ import annotations
@@ -71,6 +109,11 @@ AUTOMATIC = ("auto", "hold", "fallback")
 EXPECTED_CONDITION = {"dropout": ("stale", "missing"), "link_loss": ("stale", "missing"), "nan": ("status",),
                       "low_quality": ("low_quality",), "frozen": ("frozen",)}
 TOL = 1e-9
+#: the soak's zenoh pump reply time-out (s): see the module docstring, "Pump time-outs"
+ZENOH_PUMP_TIMEOUT_S = 0.5
+PACED_EVERY = 3  # every 3rd session (2, 5, 8, ...) runs paced
+PACED_SPEEDS = (600.0, 1000.0, 2000.0)
+DOSE_REL = 0.005  # summary dose_mg within 0.5 % of the pump's delivered_mg
 BLOWUP = 1000.0  # |u_c| beyond this many u_max is a numerical blow-up (see check_session)
 OUTCOME_DY, OUTCOME_MIN = 0.3, 15.0  # "far from the set point" and for how long (min) in auto
 
@@ -93,6 +136,10 @@ class Spec:
     commands: list  # {t, kind, value}
     u_max: float
     sigterm: float | None = None  # fraction of the ticks at which the last run is stopped by SIGTERM
+    speed: float | None = None  # paced sessions: the session speed (x real time); None = lock-step
+    stalls: list = dataclasses.field(default_factory=list)  # paced: (fraction of the ticks, SIGSTOP wall s)
+    downs: list = dataclasses.field(default_factory=list)  # paced: wall s down after each kill
+    bed_restart: float | None = None  # paced zenoh: fraction of the ticks at which the bed server restarts
 
     @property
     def n_ticks(self) -> int:
@@ -107,8 +154,9 @@ def _weight(patient: str) -> float:
 
 
 def make_spec(seed: int, index: int, hours: float, zenoh_every: int = 4,
-              controllers: tuple = ("pid", "lqg", "ilqg")) -> Spec:
-    """Session `index` of the soak with master seed `seed` (independent streams per session)."""
+              controllers: tuple = ("pid", "lqg", "ilqg"), paced_every: int = PACED_EVERY) -> Spec:
+    """Session `index` of the soak with master seed `seed` (independent streams per session); every
+    paced_every-th session (starting with session 2) is paced (see the module docstring)."""
     rng = np.random.default_rng([int(seed), int(index)])
     dur = float(hours) * 60.0
     Tu = 5.0 / 60.0
@@ -268,12 +316,42 @@ def make_spec(seed: int, index: int, hours: float, zenoh_every: int = 4,
         "session": {"controller": controller, "patient": patient,
                     "seed": int(rng.integers(0, 2**31 - 1)), "duration_min": dur, "Tu_s": 5.0, "speed": "max",
                     "bed": f"soak{index}"},
-        "pump": {"on_exit": on_exit, "timeout_s": 0.25 if transport == "zenoh" else 2.0},
+        "pump": {"on_exit": on_exit, "timeout_s": ZENOH_PUMP_TIMEOUT_S if transport == "zenoh" else 2.0},
         "transport": {"kind": "zenoh", "wait_s": 30.0} if transport == "zenoh" else {"kind": "embedded"},
         "safety": safety,
         "sim": {"faults": bed_faults, "commands": commands},
     }
-    return Spec(index, float(hours), transport, kills, config, scenario, faults, commands, u_max, sigterm)
+    spec = Spec(index, float(hours), transport, kills, config, scenario, faults, commands, u_max, sigterm)
+    if paced_every > 0 and index % paced_every == 2 % paced_every:
+        _make_paced(spec, np.random.default_rng([int(seed), int(index), 1]))
+    return spec
+
+
+def _make_paced(spec: Spec, rng: np.random.Generator) -> None:
+    """Turn a generated session into a paced one (its own random stream, so the lock-step sessions of a
+    seed do not change): a speed, SIGSTOP stalls and kills at random ticks with a random down time, and
+    over zenoh a restart of the bed server; faults and commands after the bed restart are dropped (the
+    daemon holds the last rate in manual from then on, and that is what is checked)."""
+    spec.speed = float(rng.choice(PACED_SPEEDS))
+    spec.config["session"]["speed"] = f"{spec.speed:g}"
+    spec.stalls = sorted((float(f), round(float(w), 3)) for f, w in
+                         zip(rng.uniform(0.05, 0.95, int(rng.integers(1, 4))), rng.uniform(0.2, 1.0, 3)))
+    spec.kills = sorted(float(x) for x in rng.uniform(0.1, 0.9, int(rng.integers(1, 3))))
+    spec.downs = [round(float(x), 3) for x in rng.uniform(0.2, 1.0, len(spec.kills))]
+    spec.sigterm = float(rng.uniform(max(spec.kills) + 0.03, 0.97)) if rng.random() < 0.2 else None
+    if spec.transport == "zenoh":
+        spec.bed_restart = float(rng.uniform(0.3, 0.8))
+        cut = spec.bed_restart * spec.hours * 60.0 - 1.0  # min; the restart happens at or after this tick
+        spec.faults = [f for f in spec.faults if f["t_end"] < cut]
+        spec.commands = [c for c in spec.commands if c["t"] < cut]
+        spec.config["sim"]["faults"] = [f for f in spec.config["sim"]["faults"] if f["t_end"] < cut]
+        spec.config["sim"]["commands"] = list(spec.commands)
+        # the bed restart is its own interruption: the daemon kills of this session come before it
+        spec.kills = [x for x in spec.kills if x < spec.bed_restart - 0.05][:1] or [spec.bed_restart / 2]
+        spec.downs = spec.downs[:1]
+        spec.stalls = [x for x in spec.stalls if abs(x[0] - spec.bed_restart) > 0.05]
+        if spec.sigterm is not None and spec.sigterm < spec.bed_restart + 0.05:
+            spec.sigterm = None
 
 
 def _toml_value(v) -> str:
@@ -362,6 +440,7 @@ class Run:
     wall_s: float = 0.0
     terminated_at: int | None = None  # ... when it was sent SIGTERM
     rerun: bool = False  # the same command re-run after the session ended: must be refused, nothing changed
+    bed_killed_at: int | None = None  # the record's last tick k when the bed server was killed under it
 
 
 def _start_bed_server(cfg_path: Path, bed: str, endpoint: str, log: Path) -> subprocess.Popen:
@@ -390,7 +469,9 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
     endpoint = f"tcp/127.0.0.1:{_free_port()}" if spec.transport == "zenoh" else None
     cfg_path = write_files(spec, workdir, endpoint)
     argv = [sys.executable, "-m", "claddaemon.cli", *(["--sim"] if spec.transport == "embedded" else []),
-            "--config", str(cfg_path), "--record", str(db), "-q"]
+            "--config", str(cfg_path), "--record", str(db), "-q", "--summary-json", str(workdir / "summary.json")]
+    if spec.speed is not None:
+        return run_paced(spec, workdir, db, argv, endpoint, cfg_path, timeout_s)
     server = None
     planned = len(spec.kills)
     runs: list[Run] = []
@@ -440,26 +521,139 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
             if target is not None and killed is None:
                 break  # the session ended before the kill: reported by the checker
             last = killed if killed is not None else last
-        # a session ends once: the same command again (a systemd restart, an operator's re-run) is refused
-        before = snapshot(db)
-        err = workdir / "rerun.err"
-        ts = time.perf_counter()
-        with open(err, "w") as ef:
-            r = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=ef, timeout=timeout_s)
-        runs.append(Run(argv, r.returncode, err.read_text(), None, time.perf_counter() - ts, rerun=True))
-        snaps_after_rerun = (before, snapshot(db))
+        summary, snaps_after_rerun = _rerun(argv, db, workdir, runs, timeout_s)
     finally:
-        bed_err = ""
-        if server is not None:
-            server.terminate()
-            try:
-                server.wait(20)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                server.wait(10)
-            bed_err = (workdir / "bed.err").read_text()
+        bed_err = _stop_server(server, workdir)
     return {"db": db, "runs": runs, "snapshots": snaps, "bed_stderr": bed_err, "wall_s": time.perf_counter() - t0,
-            "planned_kills": planned, "rerun_snapshots": locals().get("snaps_after_rerun")}
+            "planned_kills": planned, "rerun_snapshots": locals().get("snaps_after_rerun"),
+            "summary": locals().get("summary")}
+
+
+def _read_summary(workdir: Path) -> dict | None:
+    try:
+        return json.loads((workdir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _rerun(argv: list, db: Path, workdir: Path, runs: list, timeout_s: float) -> tuple:
+    """The session's summary, then: a session ends once: the same command again (a systemd restart, an
+    operator's re-run) is refused and changes nothing.  Returns (summary, (record before, after))."""
+    summary = _read_summary(workdir)
+    before = snapshot(db)
+    err = workdir / "rerun.err"
+    ts = time.perf_counter()
+    with open(err, "w") as ef:
+        r = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=ef, timeout=timeout_s)
+    runs.append(Run(argv, r.returncode, err.read_text(), None, time.perf_counter() - ts, rerun=True))
+    return summary, (before, snapshot(db))
+
+
+def _stop_server(server, workdir: Path) -> str:
+    if server is None:
+        return ""
+    server.terminate()
+    try:
+        server.wait(20)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        server.wait(10)
+    return "".join(p.read_text() for p in sorted(workdir.glob("bed*.err")))
+
+
+def run_paced(spec: Spec, workdir: Path, db: Path, argv: list, endpoint: str | None, cfg_path: Path,
+              timeout_s: float) -> dict:
+    """Run a paced session: the daemon at spec.speed, SIGSTOP stalls, SIGKILLs (each followed, after its
+    down time, by a restart that resumes), over zenoh a SIGKILL + restart of the bed server (the daemon
+    loses its devices and exits 3, then both restart), maybe a SIGTERM; each at the record's tick
+    fraction of the plan.  Returns the run log for check_session (stalls: the ticks they began at)."""
+    wall = spec.hours * 3600.0 / spec.speed
+    timeout_s = max(timeout_s, 120.0 + 3.0 * wall)
+    n = spec.n_ticks
+    plan = sorted([(f, "stall", w) for f, w in spec.stalls] + [(f, "kill", d) for f, d in zip(spec.kills, spec.downs)]
+                  + ([(spec.bed_restart, "bed", None)] if spec.bed_restart is not None and endpoint else [])
+                  + ([(spec.sigterm, "term", None)] if spec.sigterm is not None else []))
+    runs: list[Run] = []
+    snaps: list[dict] = []
+    stalls: list[int] = []
+    bed_snaps: list[dict] = []
+    planned = 0
+    server = None
+    t0 = time.perf_counter()
+    nrun = [0]
+    from_k = [-1]  # the record's last tick when the running daemon started
+
+    def start() -> tuple:
+        err = workdir / f"daemon{nrun[0]}.err"
+        nrun[0] += 1
+        ef = open(err, "w")
+        from_k[0] = max_tick(db)
+        return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=ef), ef, err, time.perf_counter()
+
+    def finish(p, ef, err, ts, **kw) -> None:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(30)
+        ef.close()
+        runs.append(Run(argv, p.returncode, err.read_text(), wall_s=time.perf_counter() - ts, **kw))
+
+    try:
+        if endpoint:
+            server = _start_bed_server(cfg_path, spec.config["session"]["bed"], endpoint, workdir / "bed0.err")
+        p, ef, err, ts = start()
+        last = 0
+        for f, what, arg in plan:
+            target = max(int(f * n), last + 20)
+            if target >= n - 5:
+                continue
+            # each fault hits a running session: the daemon (re)started and recorded ticks of its own (a
+            # restart at paced speed can land past the target: its start-up is session time too)
+            while p.poll() is None and max_tick(db) < max(target, from_k[0] + 3) and time.perf_counter() - ts < timeout_s:
+                time.sleep(0.003)
+            if p.poll() is not None:
+                break  # the session ended (or the daemon died) first: the checker reports it
+            last = target
+            if what == "stall":
+                stalls.append(max_tick(db))
+                p.send_signal(signal.SIGSTOP)
+                time.sleep(arg)
+                p.send_signal(signal.SIGCONT)
+            elif what == "kill":
+                planned += 1
+                p.send_signal(signal.SIGKILL)
+                p.wait(30)
+                ef.close()
+                killed = max_tick(db)
+                snaps.append(snapshot(db))
+                runs.append(Run(argv, p.returncode, err.read_text(), killed, time.perf_counter() - ts))
+                time.sleep(arg)  # down: the pump runs on at its last rate
+                p, ef, err, ts = start()
+            elif what == "bed":
+                server.kill()  # the device side dies: the daemon loses its devices ...
+                server.wait(30)
+                at = max_tick(db)
+                finish(p, ef, err, ts, bed_killed_at=at)
+                bed_snaps.append(snapshot(db))
+                # ... and both come back: a new bed (its time from 0) under the resumed session
+                server = _start_bed_server(cfg_path, spec.config["session"]["bed"], endpoint,
+                                           workdir / f"bed{len(bed_snaps)}.err")
+                p, ef, err, ts = start()
+            else:  # term
+                p.send_signal(signal.SIGTERM)
+                finish(p, ef, err, ts, terminated_at=max_tick(db))
+                p = None
+                break
+        if p is not None:
+            finish(p, ef, err, ts)
+        summary, snaps_after_rerun = _rerun(argv, db, workdir, runs, timeout_s)
+    finally:
+        bed_err = _stop_server(server, workdir)
+    return {"db": db, "runs": runs, "snapshots": snaps, "bed_snapshots": bed_snaps, "stalls": stalls,
+            "bed_stderr": bed_err, "wall_s": time.perf_counter() - t0, "planned_kills": planned,
+            "rerun_snapshots": locals().get("snaps_after_rerun"), "summary": locals().get("summary"),
+            "paced": spec.speed}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -536,6 +730,10 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     stats["transport"] = transport
     stats["controller"] = cfg.session.controller
 
+    paced = str(cfg.session.speed) != "max"
+    event_kinds = {e["kind"] for e in events}
+    stats["paced"] = paced
+    stats["stalls"] = len(run.get("stalls", []))
     # ---- process: exit codes and tracebacks
     for i, r in enumerate(run["runs"]):
         if "Traceback" in r.stderr:
@@ -552,8 +750,15 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
             stats["sigterms"] = stats.get("sigterms", 0) + 1
             if r.returncode != 4:
                 V.add("exit", f"run {i}: SIGTERM exit {r.returncode} (expected 4): {r.stderr[-500:]!r}")
-        elif r.returncode != 0:
-            V.add("exit", f"run {i}: exit code {r.returncode} (expected 0): {r.stderr[-500:]!r}")
+        elif r.bed_killed_at is not None:
+            stats["bed_restarts"] = stats.get("bed_restarts", 0) + 1
+            if r.returncode != 3:  # the devices were lost: exit 3, the session resumes
+                V.add("exit", f"run {i}: bed server killed: exit {r.returncode} (expected 3): {r.stderr[-500:]!r}")
+        elif r.returncode != 0 and not (paced and r.returncode == 5 and "overrun" in event_kinds):
+            # a paced run that was stalled (or slowed by a loaded machine) misses deadlines: it skips ticks,
+            # records an overrun, and reports that it did not run every tick with exit 5 (never 0)
+            V.add("exit", f"run {i}: exit code {r.returncode} (expected 0{', or 5 with an overrun' if paced else ''}): "
+                  f"{r.stderr[-500:]!r}")
     rs = run.get("rerun_snapshots")
     if rs is not None and rs[0] != rs[1]:
         V.add("ends_once", "the refused re-run changed the record")
@@ -570,6 +775,11 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
         V.add("record", f"session status {info.status!r}, ended {info.ended_wall!r} (SIGTERM: {terminated})")
     if terminated:  # stopped early on purpose: everything up to the stop is checked
         n_expected = min(n_expected, len(ticks))
+    _check_summary_dose(V, run, events)
+    if paced:
+        return _check_paced(V, stats, ticks, events, final, run, cfg, sc, u_max, tu_ms, n_expected)
+    if "device_restarted" in event_kinds:
+        V.add("device_restarted", "a lock-step session (its devices never restarted) raised device_restarted")
     k = np.array([t["k"] for t in ticks], dtype=np.int64)
     if not np.array_equal(k, np.arange(n_expected)):
         d = np.flatnonzero(np.diff(k) != 1)
@@ -948,9 +1158,16 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
         if f["kind"] in PUMP_KINDS + ("link_loss",):
             in_pump |= (t >= f["t_start"]) & (t < f["t_end"])
     bad = np.flatnonzero(pump_ev & ~in_pump)
-    if bad.size:
-        V.add("spurious_pump", f"pump fault events outside injected windows at ticks {bad[:5].tolist()}: "
-              f"{[pump_kind[int(b)] for b in bad[:2]]}")
+    # a real reply time-out (the zenoh pump answered later than [pump] timeout_s: a loaded machine) is a pump
+    # fault the daemon must handle like an injected one: the per-tick checks above (pump_count, pump_retry,
+    # the pump_fault alarm, the latch) hold at every pump event, injected or not; counted, not a violation
+    timeouts = [int(b) for b in bad if transport == "zenoh" and [x[0] for x in pump_kind[int(b)]] == ["pump_no_ack"]
+                and "no reply" in pump_kind[int(b)][0][1]]
+    stats["unplanned_timeouts"] = len(timeouts)
+    bad = [int(b) for b in bad if int(b) not in timeouts]
+    if bad:
+        V.add("spurious_pump", f"pump fault events outside injected windows at ticks {bad[:5]}: "
+              f"{[pump_kind[b] for b in bad[:2]]}")
     in_marker = np.zeros(n, dtype=bool)
     for f in faults:
         if f["kind"] in MARKER_KINDS + ("link_loss",):
@@ -1032,13 +1249,187 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     return V, stats
 
 
+def _check_summary_dose(V: Violations, run: dict, events: list) -> None:
+    """Dose total within DOSE_REL of delivered: the supervisor's account (summary dose_mg) against the pump's
+    own read-back of its infused volume (delivered_mg).  Not applicable after a bed restart: the new bed's
+    pump counts its volume from 0, the drug the old one gave is gone from its read-back."""
+    if not run.get("runs"):
+        return  # a record-only check: no summary
+    if run.get("bed_snapshots"):
+        return
+    s = run.get("summary")
+    if not s or s.get("dose_mg") is None or s.get("delivered_mg") is None:
+        V.add("dose_summary", f"no summary with dose_mg and delivered_mg after the session: {s!r:.200}")
+        return
+    d, p = float(s["dose_mg"]), float(s["delivered_mg"])
+    if not abs(d - p) <= DOSE_REL * max(p, 1.0):
+        V.add("dose_summary", f"supervisor dose {d:.3f} mg vs pump delivered {p:.3f} mg ({100 * (d / p - 1):+.2f} %, "
+              f"limit {100 * DOSE_REL:g} %)")
+
+
+def _check_paced(V: Violations, stats: dict, ticks: list, events: list, final: dict, run: dict, cfg, sc,
+                 u_max: float, tu_ms: int, n_expected: int) -> tuple[Violations, dict]:
+    """The invariants of a paced session, which need no tick-exact prediction (see the module docstring,
+    "Paced sessions"): the record's ticks, resumes, rate and dose limits, one induction, the exit, a bed
+    restart's response."""
+    Tu = tu_ms / 60000.0
+    n = len(ticks)
+    stats["ticks"] = n
+    if n == 0:
+        V.add("record", "no ticks")
+        return V, stats
+    stats["paced_windows"] = sum(1 for f in cfg.sim.faults if f["t_start"] <= ticks[-1]["t_min"])
+    k = np.array([x["k"] for x in ticks], dtype=np.int64)
+    t = np.array([x["t_min"] for x in ticks])
+    # ---- no tick lost or duplicated: k rises strictly from 0; a gap only where the daemon said it skipped
+    # (an overrun: "skipping to tick K") or where it restarted (the down time of a kill or a bed restart)
+    n_plan = int(round(cfg.session.duration_min * 60000 / tu_ms))  # (n_expected is cut at a SIGTERM)
+    if k[0] != 0 or np.any(np.diff(k) <= 0) or k[-1] > n_plan - 1:
+        V.add("k_sequence", f"k not strictly rising from 0 within the plan: first {k[:3].tolist()}, last {k[-1]}, "
+              f"{int(np.sum(np.diff(k) <= 0))} repeats")
+    if not np.array_equal(t, k * tu_ms / 60000.0):
+        V.add("k_sequence", "t_min != k T_u")
+    skipped_to = set()
+    for e in events:
+        if e["kind"] == "overrun" and "skipping to tick " in e["message"]:
+            skipped_to.add(int(e["message"].rsplit("skipping to tick ", 1)[1]))
+    snaps = list(run.get("snapshots", [])) + list(run.get("bed_snapshots", []))
+    restarts = sorted({len(sn["sessions"][0]["ticks"]) for sn in snaps if len(sn["sessions"]) == 1})
+    if not run.get("runs"):  # a record-only check: each 'resumed' event is at the last tick before it
+        restarts = sorted({int(np.searchsorted(t, e["t_min"] - 1e-9)) + 1 for e in events if e["kind"] == "resumed"})
+    is_restart = np.zeros(n + 1, dtype=bool)
+    for r0 in restarts:
+        is_restart[min(r0, n)] = True
+    for i in np.flatnonzero(np.diff(k) > 1) + 1:
+        if not is_restart[i] and int(k[i]) not in skipped_to:
+            V.add("k_sequence", f"ticks {k[i - 1]} -> {k[i]}: a gap without an overrun or a restart (a tick lost)")
+            break
+    stats["skipped_ticks"] = int(np.sum(np.diff(k) - 1))
+    # ---- everything recorded before a kill or a bed restart is still there
+    for j, sn in enumerate(snaps):
+        if len(sn["sessions"]) != 1:
+            V.add("restart", f"interruption {j}: {len(sn['sessions'])} sessions")
+            continue
+        s = sn["sessions"][0]
+        if final["ticks"][:len(s["ticks"])] != s["ticks"] or final["events"][:len(s["events"])] != s["events"]:
+            V.add("restart", f"interruption {j}: ticks or events recorded before it changed or were lost")
+    n_resumed = sum(1 for e in events if e["kind"] == "resumed")
+    if run.get("runs") and n_resumed != len(snaps):
+        V.add("restart", f"{n_resumed} 'resumed' events for {len(snaps)} kills and bed restarts")
+    mode = [x["mode"] for x in ticks]
+    valid = np.array([bool(x["y_valid"]) for x in ticks])
+    sup = [x["extra"]["sup"] for x in ticks]
+    c = np.array([s_["rate"] for s_ in sup], dtype=float)
+    u = np.array([np.nan if x["u"] is None else x["u"] for x in ticks])
+    cmds: dict[int, list] = collections.defaultdict(list)
+    # the run that lost its bed server cannot put the pump in its exit state (the device is gone): its
+    # pump_fault at the exit, between the last tick under the old bed and the first under the new one, is right
+    if run.get("runs"):  # the first tick under each new bed
+        rbs = [len(sn["sessions"][0]["ticks"]) for sn in run.get("bed_snapshots", []) if len(sn["sessions"]) == 1]
+    else:  # a record-only check: the record's own device_restarted events say where
+        rbs = [int(np.searchsorted(t, e["t_min"] - 1e-9)) for e in events if e["kind"] == "device_restarted"]
+    gone = [(t[rb - 1], t[rb] if rb < n else math.inf) for rb in rbs if 0 < rb]
+    for e in events:
+        if e["kind"] == "pump_fault" and any(a - 1e-9 <= e["t_min"] < b for a, b in gone):
+            stats["bed_lost_exit"] = stats.get("bed_lost_exit", 0) + 1
+        elif e["kind"] == "operator_command" and (e["data"] or {}).get("accepted"):
+            cmds[int(round(e["t_min"] * 60000.0 / tu_ms))].append(e["data"])
+        elif e["kind"] in ("controller_exception", "setpoint_refused"):
+            V.add("unexpected_event", f"t={e['t_min']:.3f}: {e['kind']}: {e['message']}")
+        elif e["kind"] == "pump_fault":
+            V.add("exit_state", f"t={e['t_min']:.3f}: {e['message']}")
+    has_cmd = np.array([bool(cmds.get(int(kk))) for kk in k])
+    # ---- every resume in hold (fall-back if the grace period ran out while it was down) at the last rate
+    for r0 in restarts:
+        if 0 < r0 < n and not has_cmd[r0]:
+            was, now = mode[r0 - 1], mode[r0]
+            ok_mode = now in ("hold", "fallback") if was in AUTOMATIC else now in (was, "hold", "fallback", "stopped")
+            if not ok_mode or c[r0] > c[r0 - 1] + TOL:
+                V.add("restart", f"tick {k[r0]}: resumed {was} at {c[r0 - 1]:.4f} -> {now} at {c[r0]:.4f} mg/min "
+                      "(expected hold at the last rate, or the fall-back after the grace period)")
+    # ---- one induction per patient
+    ind = [i for i, m_ in enumerate(mode) if m_ == "induction"]
+    if ind != list(range(len(ind))):
+        V.add("one_induction", f"induction at ticks {ind[:3]}..{ind[-3:]}: not one block from the start")
+    starts = [e for e in events if e["kind"] == "command" and (e["data"] or {}).get("kind") == "start_induction"]
+    if len(starts) != 1:
+        V.add("one_induction", f"{len(starts)} start_induction commands in the session, expected 1")
+    # ---- rates and dose limits (the account: the read-back rate u_j over [t_j, t_j+1), gaps included)
+    if not np.all(np.isfinite(c)) or np.any(c < 0) or np.any(c > u_max * (1 + 1e-12)):
+        V.add("u_max", f"commanded rate outside [0, u_max={u_max:g}]")
+    run_to = np.diff(t, append=t[-1] + Tu)
+    delivered = np.cumsum(np.where(np.isfinite(u), u, 0.0) * run_to)
+    prev_d = np.concatenate([[0.0], delivered[:-1]])
+    acc = prev_d + c * Tu
+    tot = np.array([s_["dose_total"] for s_ in sup])
+    bad = np.flatnonzero(np.abs(tot - acc) > 1e-7 * np.maximum(1.0, acc))
+    if bad.size:
+        V.add("dose_continuity", f"recorded dose_total != the delivered dose before the tick + its decided dose "
+              f"at tick {k[bad[0]]} ({tot[bad[0]]:.6f} vs {acc[bad[0]]:.6f} mg)")
+    if sc.dose_per_session is not None:
+        bad = np.flatnonzero((acc > sc.dose_per_session + 1e-6) & (c > 0))
+        if bad.size:
+            V.add("dose_session", f"session dose {acc[bad[0]]:.4f} mg > {sc.dose_per_session} mg at tick {k[bad[0]]}")
+        stats["dose_limited"] += int(acc[-1] > 0.999 * sc.dose_per_session)
+    if sc.dose_per_hour is not None:
+        # the rolling hour from the piecewise-constant delivered dose D(t); the supervisor's ring holds the
+        # gap doses in T_u pieces, so allow one tick at u_max of slack at the window's edge
+        tt = np.concatenate([t, [t[-1] + Tu]])
+        dd = np.concatenate([[0.0], delivered])
+        past_h = prev_d - np.interp(t - 60.0, tt, dd, left=0.0)
+        bad = np.flatnonzero((past_h + c * Tu > sc.dose_per_hour + u_max * Tu + 1e-6) & (c > 0))
+        if bad.size:
+            V.add("dose_hour", f"rolling-hour dose {past_h[bad[0]] + c[bad[0]] * Tu:.4f} mg > {sc.dose_per_hour} mg "
+                  f"at tick {k[bad[0]]}")
+        stats["dose_limited"] += int(np.any(past_h + c * Tu > 0.999 * sc.dose_per_hour))
+    # ---- per-tick safety that needs no prediction
+    for i in range(1, n):
+        m = mode[i]
+        dc = c[i] - c[i - 1]
+        if not valid[i] and m == "auto":
+            V.add("invalid_auto", f"tick {k[i]}: mode auto with an invalid marker")
+        if not valid[i] and m in AUTOMATIC and not has_cmd[i] and dc > TOL and not is_restart[i]:
+            V.add("increase_invalid", f"tick {k[i]}: rate rose {c[i - 1]:.4f} -> {c[i]:.4f} with an invalid marker ({m})")
+        if m in ("hold", "fallback") and mode[i - 1] in ("hold", "fallback", "auto") and not has_cmd[i] and dc > TOL:
+            V.add("increase_hold", f"tick {k[i]}: rate rose {c[i - 1]:.4f} -> {c[i]:.4f} mg/min in {m}")
+        if m == "stopped" and c[i] != 0.0:
+            V.add("stopped_zero", f"tick {k[i]}: stopped at {c[i]} mg/min")
+        if m == "auto" and mode[i - 1] in ("hold", "fallback") and dc > TOL:
+            V.add("bumpless", f"tick {k[i]}: rate jumped {c[i - 1]:.4f} -> {c[i]:.4f} mg/min on re-engage")
+    # ---- a restarted bed: ALARM_HIGH device_restarted once, then manual at the last rate to the end (the
+    # marker is another patient's now: no closed loop on it; nothing after the restart was scheduled)
+    dr = [e for e in events if e["kind"] == "device_restarted"]
+    if not rbs:
+        if dr:
+            V.add("device_restarted", f"device_restarted without a bed restart: {dr[0]['message']}")
+    elif len(dr) != 1 or dr[0]["level"] != "ALARM_HIGH":
+        V.add("device_restarted", f"{len(dr)} device_restarted events after a bed restart (expected 1 ALARM_HIGH)")
+    else:
+        rb = rbs[0]
+        i_ev = int(np.searchsorted(t, dr[0]["t_min"] - 1e-9))
+        after = slice(i_ev + 1, n)
+        if i_ev != rb:
+            V.add("device_restarted", f"device_restarted at tick index {i_ev}, the new bed served from {rb}")
+        if any(m_ != "manual" for m_ in mode[after]) or np.any(c[after] > c[i_ev] + TOL) or \
+                np.any(c[after] > c[max(rb - 1, 0)] + TOL):
+            V.add("device_restarted", f"after the bed restart: modes {sorted(set(mode[after]))}, rates "
+                  f"{c[after].min() if c[after].size else None}..{c[after].max() if c[after].size else None} "
+                  f"(expected manual at the last rate {c[max(rb - 1, 0)]:.4f})")
+    # ---- the exit state
+    end = [e["kind"] for e in events if e["kind"] in ("exit", "pump_stopped", "pump_hold") and e["t_min"] >= t[-1] - 1e-9]
+    want_end = "pump_stopped" if cfg.pump.on_exit == "stop" or c[-1] == 0.0 else "pump_hold"
+    if "exit" not in end or want_end not in end:
+        V.add("exit_state", f"session end events {end}, expected exit and {want_end} (on_exit {cfg.pump.on_exit})")
+    return V, stats
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the soak
 # ----------------------------------------------------------------------------------------------------------
 
 def soak_one(seed: int, index: int, hours: float, base: Path, zenoh_every: int = 4, keep: bool = False,
-             controllers: tuple = ("pid", "lqg", "ilqg")) -> dict:
-    spec = make_spec(seed, index, hours, zenoh_every, controllers)
+             controllers: tuple = ("pid", "lqg", "ilqg"), paced_every: int = PACED_EVERY) -> dict:
+    spec = make_spec(seed, index, hours, zenoh_every, controllers, paced_every)
     wd = base / f"session{index:03d}"
     if wd.exists():
         shutil.rmtree(wd)
@@ -1061,18 +1452,22 @@ def soak_one(seed: int, index: int, hours: float, base: Path, zenoh_every: int =
 
 
 def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int = 4, keep_dir: str | None = None,
-         out=sys.stdout, keep: bool = False, controllers: tuple = ("pid", "lqg", "ilqg")) -> dict:
+         out=sys.stdout, keep: bool = False, controllers: tuple = ("pid", "lqg", "ilqg"),
+         paced_every: int = PACED_EVERY) -> dict:
     base = Path(keep_dir) if keep_dir else Path(tempfile.mkdtemp(prefix="clad-soak-"))
     base.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = []
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, jobs)) as ex:
-        futs = [ex.submit(soak_one, seed, i, hours, base, zenoh_every, keep, controllers) for i in range(sessions)]
+        futs = [ex.submit(soak_one, seed, i, hours, base, zenoh_every, keep, controllers, paced_every)
+                for i in range(sessions)]
         for fu in concurrent.futures.as_completed(futs):
             r = fu.result()
             s = r["stats"]
             results.append(r)
-            print(f"session {r['index']:3d} {s['transport']:8s} {s.get('controller', '?'):4s} ticks={s['ticks']:6d} kills={s['kills']} "
+            print(f"session {r['index']:3d} {s['transport']:8s} {'paced' if s.get('paced') else 'lock ':5s} "
+                  f"{s.get('controller', '?'):4s} ticks={s['ticks']:6d} kills={s['kills']} stalls={s.get('stalls', 0)} "
+                  f"bed_restarts={s.get('bed_restarts', 0)} "
                   f"faults={sum(s['faults'].values()):3d} commands={s['commands']:3d} "
                   f"violations={len(r['violations'])} wall={s['wall_s']:.1f}s"
                   + (f"  (kept: {r['dir']})" if r["violations"] else ""), file=out, flush=True)
@@ -1087,9 +1482,11 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
         detected.update(r["stats"]["detected"])
         skipped.update(r["stats"].get("skipped", {}))
         for key in ("kills", "sigterms", "commands", "refused", "fallbacks", "reengages", "stops", "dose_limited",
-                    "ticks"):
+                    "ticks", "stalls", "bed_restarts", "unplanned_timeouts", "skipped_ticks", "paced_windows"):
             tot[key] += r["stats"].get(key, 0)
         tot["zenoh"] += r["stats"]["transport"] == "zenoh"
+        tot["paced"] += bool(r["stats"].get("paced"))
+        tot["paced_kills"] += r["stats"].get("kills", 0) if r["stats"].get("paced") else 0
         for cat, _ in r["violations"]:
             cats[cat] += 1
     wall = time.perf_counter() - t0
@@ -1100,6 +1497,9 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
     print(f"kills={tot['kills']} sigterms+refused_reruns={tot['sigterms']}+{len(results)} commands={tot['commands']} (refused {tot['refused']}) fallbacks={tot['fallbacks']} "
           f"reengages={tot['reengages']} pump_stops={tot['stops']} dose_limited_sessions={tot['dose_limited']} "
           f"zenoh_sessions={tot['zenoh']} ticks={tot['ticks']} wall={wall:.1f}s", file=out)
+    print(f"paced_sessions={tot['paced']} paced_kills={tot['paced_kills']} sigstop_stalls={tot['stalls']} "
+          f"bed_restarts={tot['bed_restarts']} skipped_ticks={tot['skipped_ticks']} paced_fault_windows={tot['paced_windows']} "
+          f"unplanned_pump_timeouts={tot['unplanned_timeouts']} (handled as pump faults)", file=out)
     print("violations per check: " + (", ".join(f"{k}={v}" for k, v in sorted(cats.items())) or "none"), file=out)
     shown = 0
     for r in results:
@@ -1125,6 +1525,8 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--zenoh-every", type=int, default=4, help="every K-th session over zenoh (0: none)")
     p.add_argument("--controllers", default="pid,lqg,ilqg", help="comma-separated controllers to draw from")
+    p.add_argument("--paced-every", type=int, default=PACED_EVERY,
+                   help="every P-th session paced, starting with session 2 (0: none)")
     p.add_argument("--keep", metavar="DIR", help="keep every session's files (config, record, stderr) under DIR")
     p.add_argument("--check", metavar="DB", help="only check an existing record")
     a = p.parse_args(argv)
@@ -1135,7 +1537,7 @@ def main(argv=None) -> int:
         print(f"faults={sum(stats['faults'].values())} violations={len(V)}")
         return 1 if len(V) else 0
     r = soak(a.sessions, a.hours, a.seed, a.jobs, a.zenoh_every, a.keep, keep=bool(a.keep),
-             controllers=tuple(x.strip() for x in a.controllers.split(",") if x.strip()))
+             controllers=tuple(x.strip() for x in a.controllers.split(",") if x.strip()), paced_every=a.paced_every)
     return 1 if r["violations"] else 0
 
 

@@ -88,6 +88,57 @@ def test_short_soak_has_no_violations_and_injects_every_fault_kind(tmp_path):
     assert tot["refused"] > 0 and tot["commands"] > 10 and tot["fallbacks"] > 0 and tot["reengages"] > 0
     kinds = {(x["index"], x["stats"]["transport"], x["stats"]["kills"]) for x in r["results"]}
     assert any(tr == "zenoh" and kills >= 1 for _, tr, kills in kinds), kinds  # a transport disconnect
+    # session 2 runs paced: SIGSTOP stalls and a kill at speed, checked without a tick-exact oracle
+    assert tot["paced"] == 1 and tot["stalls"] >= 1 and tot["paced_kills"] >= 1, tot
+    assert "paced_sessions=1 " in log and "sigstop_stalls=" in log
+
+
+def test_paced_zenoh_session_with_stalls_kills_and_a_bed_restart(tmp_path):
+    """A paced zenoh soak session: SIGSTOP, SIGKILL + restart, and the bed server killed and restarted under it
+    (the daemon exits 3, then holds the last rate in manual with device_restarted); then the paced checker must
+    see a lost tick, closed loop after the bed restart, a resume at a higher rate and a dose account gap."""
+    spec = soak.make_spec(2026, 5, 3.0)
+    assert spec.transport == "zenoh" and spec.speed and spec.bed_restart and spec.stalls and spec.kills
+    run = soak.run_spec(spec, tmp_path / "s")
+    v, stats = soak.check_session(run["db"], run, 5)
+    assert not v.items, v.items
+    assert stats["paced"] and stats["bed_restarts"] == 1 and stats["stalls"] >= 1 and stats["kills"] >= 1
+    assert [r.returncode for r in run["runs"] if r.bed_killed_at is not None] == [3]
+    with SessionRecord(run["db"], readonly=True) as rec:
+        [info] = rec.sessions()
+        ticks = rec.ticks(info.id)
+        dr = [e for e in rec.events(info.id) if e["kind"] == "device_restarted"]
+    assert len(dr) == 1 and dr[0]["level"] == "ALARM_HIGH"
+    ks = [x["k"] for x in ticks]
+    i_ev = next(i for i, x in enumerate(ticks) if x["t_min"] >= dr[0]["t_min"] - 1e-9)
+    assert {x["mode"] for x in ticks[i_ev + 1:]} == {"manual"}
+
+    def tampered(sql, *args):
+        d = tmp_path / f"t{len(list(tmp_path.glob('t*.db')))}.db"
+        shutil.copy(run["db"], d)
+        for suffix in ("-wal", "-shm"):
+            if Path(str(run["db"]) + suffix).exists():
+                shutil.copy(str(run["db"]) + suffix, str(d) + suffix)
+        con = sqlite3.connect(d)
+        con.execute(sql, args)
+        con.commit()
+        con.close()
+        return {m.split(": ")[1] for _, m in soak.check_session(d, run, 5)[0].items}
+
+    j = next(i for i in range(5, len(ks) - 1) if ks[i + 1] == ks[i] + 1 and ks[i] == ks[i - 1] + 1)
+    assert "k_sequence" in tampered("DELETE FROM ticks WHERE k = ?", ks[j])
+    assert "device_restarted" in tampered("UPDATE ticks SET mode = 'auto' WHERE k = ?", ks[-2])
+    assert "dose_continuity" in tampered("UPDATE ticks SET u = u + 1.0 WHERE k = ?", ks[j])
+
+
+def test_summary_dose_check_against_the_pump_read_back():
+    ok = {"runs": [object()], "summary": {"dose_mg": 100.4, "delivered_mg": 100.0}}
+    bad = {"runs": [object()], "summary": {"dose_mg": 100.6, "delivered_mg": 100.0}}
+    for run, n in ((ok, 0), (bad, 1), ({"runs": [object()], "summary": None}, 1),
+                   ({**bad, "bed_snapshots": [{}]}, 0)):  # not applicable after a bed restart
+        v = soak.Violations(0)
+        soak._check_summary_dose(v, run, [])
+        assert len(v) == n, (run, v.items)
 
 
 def test_soak_script_last_line_and_exit_status(tmp_path):
