@@ -143,3 +143,35 @@ def test_progress_is_plain_lines_off_a_terminal_and_a_bar_per_stage_on_one():
     p.step("design.json")
     out = tty.getvalue()
     assert "simulate: 100%|" in out and "write outputs: 100%|" in out and "design.json" in out
+
+
+def test_box_stats_equal_matplotlibs_and_bound_the_dots_beyond_the_whiskers():
+    from matplotlib.cbook import boxplot_stats
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(200) ** 3  # heavy tails: points beyond the 5-95 % whiskers
+    ref, got = boxplot_stats(x, whis=(5, 95))[0], plots.box_stats(x, max_fliers=10_000)
+    for k in ("med", "q1", "q3", "whislo", "whishi"):
+        assert got[k] == pytest.approx(ref[k], rel=1e-12), k
+    assert np.array_equal(np.sort(ref["fliers"]), got["fliers"])
+    big = rng.standard_normal(200_000)
+    b = plots.box_stats(np.append(big, np.nan), max_fliers=40)
+    assert b["fliers"].size == 40 and b["fliers"][0] == big.min() and b["fliers"][-1] == big.max()
+
+
+def test_metrics_figure_cells_of_a_chunked_study_are_the_lanes_of_each_configuration(tmp_path):
+    from types import SimpleNamespace
+
+    from claddaemon.session import Timing
+    from claddaemon.study.chunks import LaneGrid
+
+    designs = [ControllerDesign("pid"), ControllerDesign("ilqg", 1e6, 1.0)]
+    grid = LaneGrid(designs, [1e-6, 1e-4], [NOMINAL] + load_cohort()[:7])
+    fake = SimpleNamespace(groups=[SimpleNamespace(lanes=grid, timing=Timing(5.0))])
+    walked = SimpleNamespace(groups=[SimpleNamespace(lanes=list(grid), timing=Timing(5.0))])
+    a, b = plots._cohort_cells(fake), plots._cohort_cells(walked)
+    assert list(a) == list(b) == [(5.0, 1e-6), (5.0, 1e-4)]
+    for cond in a:
+        assert list(a[cond]) == list(b[cond]) == designs
+        for d in designs:
+            assert list(a[cond][d]) == b[cond][d] and len(b[cond][d]) == 7

@@ -232,37 +232,78 @@ def _percent_ticks(ax, smallest: float):
     ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
 
 
+MAX_FLIERS = 40  # dots per box beyond the whiskers, spread evenly over the sorted outliers (extremes included)
+
+
+def _cohort_cells(res) -> dict:
+    """{(T_u s, V): {design: lane indices of the cohort (nominal excluded)}} for every group of a study.
+
+    A chunked study's lanes are a chunks.LaneGrid (configuration-major): its cells are index ranges,
+    made without touching every lane; a plain list of lanes is walked lane by lane.
+    """
+    by_cell: dict = {}
+    for g in res.groups:
+        lanes = g.lanes
+        if hasattr(lanes, "configs") and hasattr(lanes, "patients"):
+            P = len(lanes.patients)
+            coh = np.array([i for i, p in enumerate(lanes.patients) if p.id != NOMINAL.id], dtype=np.int64)
+            if coh.size:
+                for ci, (d, V) in enumerate(lanes.configs):
+                    by_cell.setdefault((g.timing.Tu_s, V), {})[d] = ci * P + coh
+            continue
+        for i, ln in enumerate(lanes):
+            if ln.patient.id != NOMINAL.id:
+                by_cell.setdefault((g.timing.Tu_s, ln.V), {}).setdefault(ln.design, []).append(i)
+    return by_cell
+
+
+def box_stats(x, max_fliers: int = MAX_FLIERS) -> dict:
+    """matplotlib boxplot statistics (whis=(5, 95)) of x, with at most max_fliers of the points beyond
+    the whiskers: median, quartiles; whiskers at the most extreme points inside the 5-95 % percentiles;
+    non-finite values dropped.  Time O(n log n) in numpy, drawing O(max_fliers): independent of the cohort."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if not x.size:
+        nan = float("nan")
+        return dict(med=nan, q1=nan, q3=nan, whislo=nan, whishi=nan, fliers=np.zeros(0), n_beyond=0)
+    p5, q1, med, q3, p95 = np.percentile(x, (5, 25, 50, 75, 95))
+    lo, hi = x[x >= p5].min(), x[x <= p95].max()
+    fl = np.sort(x[(x < lo) | (x > hi)])
+    n_beyond = fl.size
+    if fl.size > max_fliers:
+        fl = fl[np.unique(np.linspace(0, fl.size - 1, max_fliers).round().astype(np.int64))]
+    return dict(med=med, q1=q1, q3=q3, whislo=lo, whishi=hi, fliers=fl, n_beyond=n_beyond)
+
+
 def metrics_figure(res, out: Path, paper: dict | None = None) -> dict[str, Path]:
     """fig_metrics.png/.svg: inaccuracy and bias distributions over the cohort per design, per (T_u, V).
 
-    Boxes: median, quartiles; whiskers 5-95 %; dots beyond.  paper: {(kind, rho, KI, Tu_s, V): (inacc med,
-    bias med)} draws the paper's Table 1 medians as diamonds where the configuration is one it reported.
+    Boxes: median, quartiles; whiskers 5-95 %; dots beyond (at most MAX_FLIERS per box, spread evenly
+    over the sorted outliers, the extremes included), so the time does not grow with the cohort beyond
+    the percentiles.  paper: {(kind, rho, KI, Tu_s, V): (inacc med, bias med)} draws the paper's Table 1
+    medians as diamonds where the configuration is one it reported.
     """
     plt = _pyplot()
     from matplotlib.lines import Line2D
 
-    by_cell: dict = {}
-    for g in res.groups:
-        for i, ln in enumerate(g.lanes):
-            if ln.patient.id == NOMINAL.id:
-                continue
-            by_cell.setdefault((g.timing.Tu_s, ln.V), {}).setdefault(ln.design, []).append(i)
+    by_cell = _cohort_cells(res)
     conds = list(by_cell)
     groups = {(g.timing.Tu_s, V): g for g in res.groups for V in {ln.V for ln in g.lanes}}
     designs = list(dict.fromkeys(d for c in by_cell.values() for d in c))
     fig, axes = plt.subplots(2, len(conds), figsize=(max(2.6, 0.62 * len(designs) + 0.5) * len(conds) + 0.6, 7.0),
                              squeeze=False, sharey="row")
     metrics = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
-    shown_paper = False
+    shown_paper = thinned = False
     for ci, cond in enumerate(conds):
         g = groups[cond]
         for ri, (m, label) in enumerate(metrics):
             ax = axes[ri, ci]
             ds = [d for d in designs if d in by_cell[cond]]
-            data = [np.asarray(g.metrics[m])[by_cell[cond][d]] for d in ds]
-            ax.boxplot(data, whis=(5, 95), widths=0.6, patch_artist=True,
-                       boxprops=dict(facecolor="0.85", edgecolor="k", lw=0.8),
-                       medianprops=dict(color="k", lw=1.4), flierprops=dict(marker=".", ms=3, mec="0.4"))
+            stats = [box_stats(np.asarray(g.metrics[m])[np.asarray(by_cell[cond][d])]) for d in ds]
+            ax.bxp(stats, widths=0.6, patch_artist=True,
+                   boxprops=dict(facecolor="0.85", edgecolor="k", lw=0.8),
+                   medianprops=dict(color="k", lw=1.4), flierprops=dict(marker=".", ms=3, mec="0.4"))
+            thinned = thinned or any(st["n_beyond"] > st["fliers"].size for st in stats)
             if m == "bias":
                 ax.axhline(0.0, color=COL_SP, lw=0.8, ls="--", zorder=0)
             # logarithmic (bias: linear within +/-1 %): a poorly tracking design does not squash the rest
@@ -283,6 +324,9 @@ def metrics_figure(res, out: Path, paper: dict | None = None) -> dict[str, Path]
             if ci == 0:
                 ax.set_ylabel(label)
     handles = [Line2D([], [], color="k", lw=1.4, label="median over the cohort (box: 25-75 %, whiskers: 5-95 %)")]
+    if thinned:
+        handles.append(Line2D([], [], color="0.4", marker=".", ls="", label=f"beyond the whiskers (at most {MAX_FLIERS} "
+                              "per box, spread evenly, extremes included)"))
     if shown_paper:
         handles.append(Line2D([], [], color=COL_NOMINAL, marker="D", ls="", label="paper's Table 1 median"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False)
