@@ -311,6 +311,30 @@ def test_a_plugin_controller_and_pump_run_a_session_and_a_study(plugin):
     assert [r["controller"] for r in rows] == ["pid", "pctl"]
     assert all(r["inacc"] == r["inacc"] for r in rows)  # finite metrics for both kinds
 
+    # two designs of the plug-in kind (its parameter is neither rho nor KI) are two table rows, told apart
+    # by their design label; the built-in kinds' rows keep the paper's columns
+    from claddaemon.cohort import load_cohort
+    from claddaemon.study.paper import write_outputs
+    from claddaemon.control.design import DesignBasis
+
+    two = [ControllerDesign("pid"), ControllerDesign("pctl", 100.0), ControllerDesign("pctl", 400.0)]
+    cohort = load_cohort()[:3]
+    res = run_study(cohort, two, [5.0], [1e-6], PAPER.replace(duration_min=60.0), traces=False)
+    table = res.table_rows()
+    assert [(r["controller"], r.get("design")) for r in table] == [
+        ("pid", None), ("pctl", "pctl Kp=100"), ("pctl", "pctl Kp=400")]
+    assert table[1]["inacc_med"] != table[2]["inacc_med"]  # each row is its own design's sessions
+    paths = write_outputs(res, plugin / "study", DesignBasis(), figures=False)
+    with open(paths["table1.csv"]) as f:
+        lines = f.read().splitlines()
+    assert lines[0].endswith(",uavg_max,design") and len(lines) == 4
+    assert lines[2].endswith(",pctl Kp=100") and lines[3].endswith(",pctl Kp=400") and lines[1].endswith(",")
+    md = paths["table1.md"].read_text()
+    assert "| pctl Kp=100 |" in md and "| pctl Kp=400 |" in md and "| pid |" in md
+    with open(paths["sessions.csv"]) as f:
+        sess = f.read().splitlines()
+    assert sess[0].endswith(",design") and sum(ln.endswith(",pctl Kp=400") for ln in sess) == 3
+
     # the CLI spells it like the built-in ones: the study grid and the daemon
     env_path = f"{plugin}"
     bad = subprocess.run([sys.executable, "-m", "claddaemon.cli", "study", "run", "--out", str(plugin / "o"),

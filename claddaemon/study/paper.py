@@ -9,7 +9,7 @@ import numpy as np
 
 from ..control.design import PAPER_DESIGNS, DesignBasis, design_report
 from ..model import NOMINAL
-from .runner import SESSION_COLUMNS, TABLE_COLUMNS, StudyResult, write_csv
+from .runner import StudyResult, table_columns, write_csv
 
 PAPER_TUS = (5.0, 10.0)
 PAPER_VS = (1e-6, 1e-4)
@@ -71,7 +71,7 @@ def table1_markdown(rows: list[dict], setup: str | None = None) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         p = PAPER_TABLE1.get(_key(r), ("", "", ""))
-        lines.append(f"| {r['controller']} | {num(r['rho'])} | {num(r['KI'])} | {r['Tu_s']:g} | {r['V']:g} | "
+        lines.append(f"| {_cell(r.get('design', r['controller']))} | {num(r['rho'])} | {num(r['KI'])} | {r['Tu_s']:g} | {r['V']:g} | "
                      f"{f(r, 'inacc')} | {p[0]} | {f(r, 'bias')} | {p[1]} | {f(r, 'uavg')} | {p[2]} |")
     if setup is None:
         about = ("Our cohort is heavier and older than the paper's (see docs/reproduction.md), "
@@ -146,9 +146,9 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
     rows = res.table_rows()
     paths = {"table1.csv": out / "table1.csv", "sessions.csv": out / "sessions.csv", "table1.md": out / "table1.md",
              "design.json": out / "design.json"}
-    write_csv(paths["table1.csv"], rows, TABLE_COLUMNS)
+    write_csv(paths["table1.csv"], rows, table_columns(rows))
     done("table1.csv")
-    write_csv(paths["sessions.csv"], res.session_rows(), SESSION_COLUMNS)
+    write_csv(paths["sessions.csv"], res.session_rows(), res.session_columns())
     done("sessions.csv")
     paths["table1.md"].write_text(table1_markdown(rows, setup) + findings_markdown(paper_findings(rows), setup))
     done("table1.md")

@@ -32,6 +32,18 @@ class StudyResult:
     sim_cpu_seconds: float = 0.0
     memory_estimate: int = 0  # bytes, check_memory's estimate of the peak
 
+    def designs(self) -> list[ControllerDesign]:
+        """The study's designs, each once, in grid order."""
+        out: dict = {}
+        for g in self.groups:
+            for d in (g.lanes.designs if isinstance(g.lanes, LaneGrid) else (ln.design for ln in g.lanes)):
+                out.setdefault(design_key(d), d)
+        return list(out.values())
+
+    def session_columns(self) -> list[str]:
+        """SESSION_COLUMNS, and "design" (the design's label) when a design's parameters are not rho / KI."""
+        return SESSION_COLUMNS + (["design"] if any(needs_design_column(d) for d in self.designs()) else [])
+
     def session_rows(self) -> Iterator[dict]:
         """One row per session (lazily: a 10^6-lane study is not held as dicts)."""
         for g in self.groups:
@@ -41,7 +53,7 @@ class StudyResult:
                 yield {
                     "controller": d.kind, "rho": d.rho if d.rho is not None else "", "KI": d.KI if d.KI else "",
                     "Tu_s": g.timing.Tu_s, "V": ln.V, "patient": ln.patient.id,
-                    **{k: float(v[i]) for k, v in cols.items()},
+                    **{k: float(v[i]) for k, v in cols.items()}, **_design_cell(d),
                 }
 
     def table_rows(self, include_nominal: bool = False) -> list[dict]:
@@ -53,26 +65,47 @@ class StudyResult:
                 coh = np.array([include_nominal or p.id != NOMINAL.id for p in g.lanes.patients])
                 for c, (d, V) in enumerate(g.lanes.configs):
                     idx = np.flatnonzero(coh) + c * P
-                    sel.setdefault(_table_key(d, g.timing.Tu_s, V), []).append((g, idx))
+                    sel.setdefault(_table_key(d, g.timing.Tu_s, V), []).append((g, d, idx))
             else:
                 per: dict = {}
                 for i, ln in enumerate(g.lanes):
                     if include_nominal or ln.patient.id != NOMINAL.id:
-                        per.setdefault(_table_key(ln.design, g.timing.Tu_s, ln.V), []).append(i)
-                for key, idx in per.items():
-                    sel.setdefault(key, []).append((g, np.array(idx)))
+                        per.setdefault(_table_key(ln.design, g.timing.Tu_s, ln.V), (ln.design, []))[1].append(i)
+                for key, (d, idx) in per.items():
+                    sel.setdefault(key, []).append((g, d, np.array(idx)))
         out = []
-        for key, parts in sel.items():
-            row = dict(zip(TABLE_COLUMNS[:5], key))
+        for (_, Tu_s, V), parts in sel.items():
+            d = parts[0][1]
+            row = {"controller": d.kind, "rho": d.rho if d.rho is not None else "", "KI": d.KI if d.KI else "",
+                   "Tu_s": Tu_s, "V": V}
             for m in ("inacc", "bias", "uavg"):
-                v = np.concatenate([np.asarray(g.metrics[m])[idx] for g, idx in parts])
+                v = np.concatenate([np.asarray(g.metrics[m])[idx] for g, _, idx in parts])
                 row[f"{m}_med"], row[f"{m}_min"], row[f"{m}_max"] = float(np.median(v)), float(v.min()), float(v.max())
-            out.append(row)
+            out.append(row | _design_cell(d))
         return out
 
 
+def design_key(d: ControllerDesign) -> tuple:
+    """A design's identity: its kind and its Params (a frozen dataclass), whatever the kind's parameters."""
+    return (d.kind, d.params)
+
+
+def needs_design_column(d: ControllerDesign) -> bool:
+    """True if the rho / KI columns do not tell this design from another of its kind (a plug-in kind's Params)."""
+    return any(f.name not in ("rho", "KI") for f in dataclasses.fields(d.params))
+
+
+def table_columns(rows: list[dict]) -> list[str]:
+    """TABLE_COLUMNS, and "design" (the design's label) when a row's design has parameters other than rho / KI."""
+    return TABLE_COLUMNS + (["design"] if any("design" in r for r in rows) else [])
+
+
+def _design_cell(d: ControllerDesign) -> dict:
+    return {"design": d.label} if needs_design_column(d) else {}
+
+
 def _table_key(d: ControllerDesign, Tu_s: float, V: float) -> tuple:
-    return (d.kind, d.rho if d.rho is not None else "", d.KI if d.KI else "", Tu_s, V)
+    return (design_key(d), Tu_s, V)
 
 
 def run_study(patients: list[Patient], designs: list[ControllerDesign], Tus_s: list[float], Vs: list[float],
