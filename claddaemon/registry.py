@@ -8,9 +8,10 @@ built-in ones exactly like a third party's (pyproject.toml,
 group                      an entry point names ...
 =========================  =====================================================
 claddaemon.controllers     a ControllerKind (claddaemon.control.kinds)
-claddaemon.pumps           a factory (cfg, bed) -> Pump for a simulated bed
-claddaemon.monitors        a factory (cfg, bed) -> MarkerSource for a simulated bed
-claddaemon.transports      an async opener (cfg, stack, bed, clock, events) -> DeviceSet
+claddaemon.pumps           a factory (cfg, bed) -> Pump for a simulated bed (embedded transport),
+                           or a SerialDeviceKind (claddaemon.devices.serial; serial transport)
+claddaemon.monitors        the same for monitors (MarkerSource)
+claddaemon.transports      an async opener (cfg, stack, session, bed, clock, events) -> DeviceSet
 claddaemon.sinks           a factory (cfg, stack, ctx) -> TickSink or None
 =========================  =====================================================
 

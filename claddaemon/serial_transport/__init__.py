@@ -218,7 +218,9 @@ def device_kind(cfg: Config, role: str) -> SerialDeviceKind:
     try:
         kind = reg.get(name)
     except RegistryError as e:
-        raise ConfigError(f"[transport] {role}: {e}") from None
+        stale = " (claddaemon's own entry points are missing: its installed metadata is older than the code; " \
+                "reinstall it: pip install -e . or pip install .)" if name == DEFAULT_KINDS[role] else ""
+        raise ConfigError(f"[transport] {role}: {e}{stale}") from None
     if not isinstance(kind, SerialDeviceKind) or kind.role != role:
         serial = [n for n in reg.names() if isinstance(reg.get(n), SerialDeviceKind) and reg.get(n).role == role]
         raise ConfigError(f"[transport] {role} = {name!r} is not a serial {role}; with [transport] kind = 'serial' "
