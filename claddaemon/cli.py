@@ -65,8 +65,10 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--ctl-listen", metavar="ENDPOINT", action="append",
                    help="accept operator commands (claddaemon ctl) on this zenoh endpoint: 'local' (a unix socket "
                         "in the private runtime directory) or tls/HOST:PORT with [security] certificates")
-    p.add_argument("--pump-port", metavar="DEV", help="NE-1000 serial port, e.g. /dev/ttyUSB0")
-    p.add_argument("--monitor-port", metavar="DEV", help="BIS Vista serial port")
+    p.add_argument("--pump-port", metavar="DEV",
+                   help="the serial pump's port ([transport] pump, default the NE-1000), e.g. /dev/ttyUSB0")
+    p.add_argument("--monitor-port", metavar="DEV",
+                   help="the serial monitor's port ([transport] monitor, default the BIS Vista)")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "TARGET"),
                    help="telemetry: off (default) | spawn | connect [URL] | save PATH.rrd")
     p.add_argument("--record", metavar="PATH",
