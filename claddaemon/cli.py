@@ -4,21 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 
-# One BLAS / OpenMP thread unless the user set them, before numpy is first imported (by .config): the
-# models are 4x4, and on a loaded machine a threaded OpenBLAS made each expm take 15-20 ms instead of
-# 0.03 ms (a paced session's skipped stretch is integrated by one).  Also in deploy/claddaemon@.service.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
+from . import blas_threads  # noqa: F401  (first: one BLAS thread before numpy is imported)
 from .config import ConfigError, load_config  # noqa: E402
 
 EXIT_CODES = {
     0: "session completed",
-    2: "bad command line, configuration, cohort or scenario (nothing was started)",
-    3: "a device was missing or failed in a way the session could not continue",
     1: "unexpected error (a bug); an interrupted session on --record resumes when re-run",
     2: "bad command line, configuration, cohort or scenario, an unusable output path or record, or a record "
        "whose last session ended (pass --new-session); nothing was started",

@@ -11,6 +11,8 @@ bed's simulated time in every speed mode.
 
 from __future__ import annotations
 
+from claddaemon import blas_threads  # noqa: F401  (first: one BLAS thread before numpy is imported)
+
 import argparse
 import logging
 import signal

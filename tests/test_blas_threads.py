@@ -1,7 +1,7 @@
-"""The claddaemon command runs numpy/scipy with one BLAS thread unless the user chose a number.
+"""The claddaemon and claddaemon-sim commands run numpy/scipy with one BLAS thread unless the user chose a number.
 
 A threaded OpenBLAS on a loaded machine made each 4x4 expm take 15-20 ms instead of 0.03 ms; the
-daemon's entry point (claddaemon/cli.py) sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy
+entry points (claddaemon/cli.py, sim_devices/cli.py, through claddaemon/blas_threads.py) set OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy
 is imported.  Checked in a fresh interpreter, by asking every loaded OpenBLAS how many threads it runs.
 """
 
@@ -13,7 +13,8 @@ import pytest
 
 PROBE = r"""
 import ctypes, json, sys
-import claddaemon.cli  # the entry point, first: before anything imports numpy
+import importlib
+importlib.import_module(sys.argv[1])  # the entry point, first: before anything imports numpy
 import numpy, scipy.linalg
 libs = sorted({l.split()[-1] for l in open("/proc/self/maps") if "openblas" in l.lower() and ".so" in l})
 out = {}
@@ -29,10 +30,10 @@ print(json.dumps(out))
 """
 
 
-def _blas_threads(**env_set) -> dict:
+def _blas_threads(entry="claddaemon.cli", **env_set) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     env.update(env_set)
-    r = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", PROBE, entry], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     import json
 
@@ -43,8 +44,9 @@ def _blas_threads(**env_set) -> dict:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="needs /proc/self/maps to find the loaded BLAS")
-def test_the_daemon_entry_point_pins_one_blas_thread():
-    threads = _blas_threads()
+@pytest.mark.parametrize("entry", ["claddaemon.cli", "sim_devices.cli"])
+def test_the_entry_points_pin_one_blas_thread(entry):
+    threads = _blas_threads(entry)
     assert set(threads.values()) == {1}, threads
 
 
