@@ -18,8 +18,10 @@ lost so far); optionally ``version`` (pump identity) or ``device_info()`` (monit
 Emulator (``--sim``): ``emulator(settings, ctx: EmulatorContext)`` returns an object with
 ``start()``, ``stop()`` and ``port`` (the path its driver opens); a pump emulator calls
 ``ctx.on_rate(mL/min)`` whenever its plunger rate changes; a monitor emulator has
-``publish(y, quality, t_min, seq) -> bool`` (False: not put on the wire, the host does not
-stream) and ``sample_time(seq)`` (the simulated time of a sample, min; the driver's
+``publish(y, quality, t_min, seq)`` (puts the sample on the wire while the host streams), a
+``stats`` dict whose ``"unrequested"`` count it raises for each sample it did not put on the wire
+(the simulated bed compares it before and after each publish, sim_devices/serial_bed.py, to know
+which sample the driver can wait for) and ``sample_time(seq)`` (the simulated time of a sample, min; the driver's
 `SerialLink.sample_time`).  Optional: ``vanish()`` / ``reappear()`` (port outages in tests),
 ``raise_alarm(code)``, ``set_silent(on)``, ``set_rate_mismatch(factor)`` (the bed's pump faults).
 """
