@@ -104,6 +104,7 @@ def test_kernel_median_equals_numpys(m):
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(m)
     a = rng.standard_normal(m).round(1)
-    assert kernel._median_inplace(a.copy()) == np.median(a)
+    rs, hist = np.empty((2, m), np.uint64), np.empty(kernel._RADIX, np.int64)
+    assert kernel._median(a, rs, hist) == np.median(a)
     a[m // 2] = np.nan
-    assert np.isnan(kernel._median_inplace(a.copy()))
+    assert np.isnan(kernel._median(a, rs, hist))

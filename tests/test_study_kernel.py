@@ -187,3 +187,18 @@ def test_kept_lanes_across_blocks_get_the_same_traces_and_every_lane_the_same_me
     assert np.array_equal(part.y, full.y[:, keep]) and np.array_equal(part.u, full.u[:, keep])
     for m in full.metrics:
         assert np.array_equal(part.metrics[m], full.metrics[m]), m
+
+
+def test_the_kernels_median_is_numpys_exactly_with_ties_signs_and_any_length():
+    rng = np.random.default_rng(5)
+    rs, hist = np.empty((2, 5000), np.uint64), np.empty(kernel._RADIX, np.int64)
+    cases = [np.array([3.0]), np.array([2.0, -1.0]), np.full(4000, 0.25), np.array([0.0, -0.0, 0.0, -0.0]),
+             np.array([-np.inf, 1.0, np.inf, 2.0]), np.array([1.0, np.nan, 2.0])]
+    for n in (2, 3, 63, 64, 65, 66, 1000, 4999, 5000):
+        cases += [rng.standard_normal(n) * 10.0 ** rng.integers(-8, 8),
+                  rng.integers(-3, 4, n).astype(float),  # many ties
+                  np.abs(rng.standard_normal(n)) + 1.0]  # one binade: the exponent pass does not split it
+    for a in cases:
+        got = kernel._median(a, rs[:, :a.size], hist)
+        want = np.median(a)
+        assert (np.isnan(got) and np.isnan(want)) or got == want, (a.size, got, want)

@@ -129,6 +129,8 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     m = T - kw0
     pe = np.empty(max(m, 0))
     ape = np.empty(max(m, 0))
+    rs = np.empty((2, max(m, 0)), dtype=np.uint64)  # radix-select scratch (_kth)
+    hist = np.empty(_RADIX, dtype=np.int64)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -233,11 +235,11 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                 X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
                 X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
                 X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
-        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape)
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape, rs, hist)
 
 
 @njit(cache=True, inline="always")
-def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape):
+def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape, rs, hist):
     """A block's traces into the lanes' rows of Y, U, YT, and its lanes' metrics into M."""
     T = YB.shape[0]
     if n_steps == 0:
@@ -252,7 +254,7 @@ def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue
                 for k in range(T):
                     YT[r, k] = YTB[k, b]
         if M.shape[0] > 0:
-            _metrics_row(YTB[:, b] if mtrue else YB[:, b], UB[:, b], ysp, kw0, thc, pe, ape, M, b0 + b)
+            _metrics_row(YTB[:, b] if mtrue else YB[:, b], UB[:, b], ysp, kw0, thc, pe, ape, rs, hist, M, b0 + b)
 
 
 @njit(cache=True, nogil=True)
@@ -270,6 +272,8 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     nsp = FF.shape[0]
     pe = np.empty(max(m, 0))
     ape = np.empty(max(m, 0))
+    rs = np.empty((2, max(m, 0)), dtype=np.uint64)  # radix-select scratch (_kth)
+    hist = np.empty(_RADIX, dtype=np.int64)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -410,7 +414,7 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                 X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
                 X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
                 X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
-        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape)
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, pe, ape, rs, hist)
 
 
 _COMPILE: dict[str, tuple[float, bool]] = {}
@@ -439,51 +443,83 @@ def compile_report() -> str:
     return "numba kernel first call (incl. compile or cache load, cache in " + where + "): " + ", ".join(parts)
 
 
+_RADIX = 4096  # buckets per radix-select pass (12 bits: the first pass is the sign and the exponent)
+_SIGN = 0x8000000000000000
+
+
 @njit(cache=True, nogil=True)
-def _median_inplace(a):
-    """np.median of a 1-d array, reordering it (quickselect at the middle; NaN -> NaN)."""
+def _kth(a, k, rs, hist):
+    """The k-th smallest (0-based) of a (finite values), exactly: a radix select on the float64 bits
+    mapped to unsigned integers that sort as the floats do (sign bit set: all bits flipped, else the
+    sign bit set), 12 bits per pass from the top on the elements still in the k-th's bucket, the last
+    <= 64 sorted.  No data-dependent branches in the passes (a quickselect mispredicts half its
+    comparisons); rs (2, n) uint64 and hist (_RADIX,) int64 are scratch."""
+    n = a.shape[0]
+    sign = np.uint64(_SIGN)
+    bits = a.view(np.uint64)
+    src = rs[0]
+    dst = rs[1]
+    for i in range(n):
+        b = bits[i]
+        src[i] = ~b if b & sign else b | sign
+    m = n
+    shift = 52
+    mask = np.uint64(_RADIX - 1)
+    while m > 64 and shift >= 0:
+        sh = np.uint64(shift)
+        for j in range(_RADIX):
+            hist[j] = 0
+        for i in range(m):
+            hist[(src[i] >> sh) & mask] += 1
+        c = 0
+        bkt = 0
+        for j in range(_RADIX):
+            if c + hist[j] > k:
+                bkt = j
+                break
+            c += hist[j]
+        k -= c
+        ub = np.uint64(bkt)
+        cnt = 0
+        for i in range(m):
+            x = src[i]
+            dst[cnt] = x
+            cnt += ((x >> sh) & mask) == ub
+        m = cnt
+        src, dst = dst, src
+        shift -= 12
+    key = np.sort(src[:m])[k]
+    dst[0] = key ^ sign if key & sign else ~key
+    return dst[:1].view(np.float64)[0]
+
+
+@njit(cache=True, nogil=True)
+def _median(a, rs, hist):
+    """np.median of a 1-d array (NaN -> NaN), a unchanged: the middle order statistic(s) by _kth."""
     m = a.shape[0]
     for i in range(m):
         if np.isnan(a[i]):
             return np.nan
     h = m // 2
-    lo = 0
-    hi = m - 1
-    while lo < hi:  # Hoare selection of the h-th smallest
-        piv = a[(lo + hi) // 2]
-        i = lo
-        j = hi
-        while i <= j:
-            while a[i] < piv:
-                i += 1
-            while a[j] > piv:
-                j -= 1
-            if i <= j:
-                t = a[i]
-                a[i] = a[j]
-                a[j] = t
-                i += 1
-                j -= 1
-        if h <= j:
-            hi = j
-        elif h >= i:
-            lo = i
-        else:
-            break
-    mid = a[h]
+    hi = _kth(a, h, rs, hist)
     if m % 2 == 1:
-        return mid
-    below = a[0]
-    for i in range(1, h):
-        if a[i] > below:
-            below = a[i]
-    return (below + mid) / 2.0
+        return hi
+    below = 0  # the (h-1)-th is the largest value below the h-th, or the h-th itself (ties)
+    lo = -np.inf
+    for i in range(m):
+        x = a[i]
+        less = x < hi
+        below += less
+        lo = max(lo, x if less else -np.inf)
+    if below < h:
+        lo = hi
+    return (lo + hi) / 2.0
 
 
 @njit(cache=True)
-def _metrics_row(y, u, ysp, k0, thc, pe, ape, out, ln):
+def _metrics_row(y, u, ysp, k0, thc, pe, ape, rs, hist, out, ln):
     """metrics.lane_metrics for one lane: y, u (ticks,); window ticks k0..; thc (window,) centred
-    time in h; pe, ape scratch (window,); out[ln] in metrics.METRICS order
+    time in h; pe, ape (window,), rs, hist (_median) scratch; out[ln] in metrics.METRICS order
     (inacc, bias, uavg, mdpe, mdape, wobble, divergence, time_in_band)."""
     T = y.shape[0]
     m = T - k0
@@ -507,8 +543,8 @@ def _metrics_row(y, u, ysp, k0, thc, pe, ape, out, ln):
     su = 0.0
     for k in range(T):
         su += u[k]
-    mdape = _median_inplace(ape)
-    mdpe = _median_inplace(pe)
+    mdape = _median(ape, rs, hist)
+    mdpe = _median(pe, rs, hist)
     for j in range(m):
         pe[j] = abs(pe[j] - mdpe)
     out[ln, 0] = mdape
@@ -516,6 +552,6 @@ def _metrics_row(y, u, ysp, k0, thc, pe, ape, out, ln):
     out[ln, 2] = su / T
     out[ln, 3] = mdpe
     out[ln, 4] = mdape
-    out[ln, 5] = _median_inplace(pe)
+    out[ln, 5] = _median(pe, rs, hist)
     out[ln, 6] = (sat - sa / m * st) / s2
     out[ln, 7] = 100.0 * band / m
