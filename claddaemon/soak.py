@@ -72,6 +72,11 @@ of before still timed out 2-3 times per loaded 24-h session.  A time-out outside
 real pump fault the daemon must handle like an injected one: the per-tick checks (failure count, no retry at a
 higher rate, the pump_fault alarm, the latch to stopped) hold at every pump event, injected or not, so such a
 time-out is counted (unplanned_pump_timeouts) and not a violation; any other pump event outside a window is.
+Over zenoh a read-back mismatch can also reach the daemon as a status publication of a rate nobody commanded
+(pump_uncommanded, when it arrives before the next tick: timing, not predicted): the supervisor stops the pump
+at once with ALARM_HIGH, so the M-th failure on that tick finds it stopped and raises no pump_stopped; accepted
+only within two ticks of an injected pump-fault window and only if the mode is stopped (spurious_uncommanded,
+uncommanded_stop).
 
 The last line printed is exactly `sessions=<n> sim_hours=<h> faults=<f> violations=<v>` (faults: the injected
 windows with a checked response, lock-step sessions); the exit status is 1 if v > 0.
@@ -850,6 +855,7 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     mode_ev: dict[int, list] = collections.defaultdict(list)
     end_kinds = []
     waits = []
+    uncommanded: set[int] = set()  # ticks with a pump_uncommanded event (the supervisor stops the pump)
     c_last = float(ticks[-1]["extra"]["sup"]["rate"])
     for e in events:
         i = kt(e["t_min"])
@@ -867,6 +873,8 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
             mode_ev[i].append(e["data"])
         elif kind == "pump_fault":
             V.add("exit_state", f"t={e['t_min']:.3f}: {e['message']}")
+        elif kind == "pump_uncommanded" and i < n:
+            uncommanded.add(i)
         elif kind in ("controller_exception", "setpoint_refused", "overrun"):
             V.add("unexpected_event", f"t={e['t_min']:.3f}: {kind}: {e['message']}")
         elif kind == "sample_wait":
@@ -1028,7 +1036,10 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
             V.add("pump_count", f"tick {i}: {fails[i]} consecutive pump faults recorded, expected {want}")
         if fails[i] >= M and m != "stopped":
             V.add("pump_stop", f"tick {i}: {fails[i]} consecutive pump faults but mode {m}")
-        if fails[i] >= M and mp != "stopped" and (alarms[i].get("pump_stopped") is None):
+        # (a pump that runs at a rate nobody commanded -- over zenoh its status publications show a read-back
+        # mismatch as that too, when one arrives before the tick -- is stopped at once by device_integrity with
+        # ALARM_HIGH pump_uncommanded; the M-th failure on that tick then finds the mode stopped already)
+        if fails[i] >= M and mp != "stopped" and alarms[i].get("pump_stopped") is None and i not in uncommanded:
             V.add("alarm", f"tick {i}: latched stop without the pump_stopped alarm")
         if fails[i] >= 1 and (alarms[i].get("pump_fault") is None or not alarms[i]["pump_fault"]["condition_active"]):
             V.add("alarm", f"tick {i}: pump fault without an active pump_fault alarm")
@@ -1168,6 +1179,16 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     if bad:
         V.add("spurious_pump", f"pump fault events outside injected windows at ticks {bad[:5]}: "
               f"{[pump_kind[b] for b in bad[:2]]}")
+    # an uncommanded pump rate only where an injected pump fault made the pump run at another rate (and the
+    # next two ticks: the status publication can arrive after the window's last tick)
+    near_pump = in_pump | np.concatenate([[False], in_pump[:-1]]) | np.concatenate([[False, False], in_pump[:-2]])
+    bad = sorted(i for i in uncommanded if not near_pump[i])
+    if bad:
+        V.add("spurious_uncommanded", f"pump_uncommanded outside injected pump-fault windows at ticks {bad[:5]}")
+    for i in sorted(uncommanded):
+        if mode[i] != "stopped" and i + 1 < n and mode[i + 1] != "stopped" and not has_cmd[i + 1]:
+            V.add("uncommanded_stop", f"tick {i}: pump_uncommanded but mode {mode[i]} / {mode[i + 1]} (expected stopped)")
+            break
     in_marker = np.zeros(n, dtype=bool)
     for f in faults:
         if f["kind"] in MARKER_KINDS + ("link_loss",):

@@ -187,6 +187,10 @@ def test_checker_is_not_vacuous(tmp_path):
     assert "k_sequence" in tampered("DELETE FROM ticks WHERE k = 100")
     assert "response_no_reply" in tampered("DELETE FROM events WHERE kind = 'pump_no_ack' AND t_min > 30.1")
     assert "dose_hour" in tampered("UPDATE session SET config_json = json_set(config_json, '$.safety.dose_per_hour', 50.0)")
+    # a pump running at a rate nobody commanded, with no injected pump fault to explain it (and not stopped)
+    assert {"spurious_uncommanded", "uncommanded_stop"} <= tampered(
+        "INSERT INTO events (session_id, t_min, wall_s, level, kind, message) "
+        "VALUES (1, 40.0, 0, 'ALARM_HIGH', 'pump_uncommanded', 'tampered')")
 
 
 # ------------------------------------------------------------------------------------------------ H1-H9: marker
