@@ -1350,16 +1350,35 @@ def _check_paced(V: Violations, stats: dict, ticks: list, events: list, final: d
     else:  # a record-only check: the record's own device_restarted events say where
         rbs = [int(np.searchsorted(t, e["t_min"] - 1e-9)) for e in events if e["kind"] == "device_restarted"]
     gone = [(t[rb - 1], t[rb] if rb < n else math.inf) for rb in rbs if 0 < rb]
+    # a paced daemon logs a command at the clock's time, a little after its tick's t_k (under load more than
+    # T_u / 2): an event belongs to the last recorded tick at or before it
+    def tick_of(tm: float) -> int:
+        return max(0, int(np.searchsorted(t, tm + 1e-9, side="right")) - 1)
+
+    ctrl_faults = []
     for e in events:
         if e["kind"] == "pump_fault" and any(a - 1e-9 <= e["t_min"] < b for a, b in gone):
             stats["bed_lost_exit"] = stats.get("bed_lost_exit", 0) + 1
         elif e["kind"] == "operator_command" and (e["data"] or {}).get("accepted"):
-            cmds[int(round(e["t_min"] * 60000.0 / tu_ms))].append(e["data"])
-        elif e["kind"] in ("controller_exception", "setpoint_refused"):
+            cmds[int(k[tick_of(e["t_min"])])].append(e["data"])
+        elif e["kind"] == "controller_exception":
+            ctrl_faults.append((tick_of(e["t_min"]), e))
+        elif e["kind"] == "setpoint_refused":
             V.add("unexpected_event", f"t={e['t_min']:.3f}: {e['kind']}: {e['message']}")
         elif e["kind"] == "pump_fault":
             V.add("exit_state", f"t={e['t_min']:.3f}: {e['message']}")
     has_cmd = np.array([bool(cmds.get(int(kk))) for kk in k])
+    # a controller fault (the 1000 u_max blow-up guard: after an outage of tens of simulated minutes the patient
+    # is far from the set point, and the rho = 1e13 LQG / ILQG designs answer with outputs of 1e4-1e6 mg/min)
+    # must get its defined response at its tick: no closed loop on it, and from auto the fall-back with the
+    # controller_fault alarm (in hold the output was not used: the loop resets the controller, which re-engages
+    # bumplessly after N good samples)
+    for i, e in ctrl_faults:
+        al = {a["kind"] for a in sup[i]["alarms"]}
+        if mode[i] == "auto" or (i and mode[i - 1] == "auto" and "controller_fault" not in al):
+            V.add("controller_exception", f"tick {k[i]}: {e['message'][:120]}: mode {mode[i - 1] if i else None} -> "
+                  f"{mode[i]}, alarms {sorted(al)} (expected no closed loop; from auto the controller_fault alarm)")
+    stats["controller_faults"] = len(ctrl_faults)
     # ---- every resume in hold (fall-back if the grace period ran out while it was down) at the last rate
     for r0 in restarts:
         if 0 < r0 < n and not has_cmd[r0]:
@@ -1503,7 +1522,8 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
         detected.update(r["stats"]["detected"])
         skipped.update(r["stats"].get("skipped", {}))
         for key in ("kills", "sigterms", "commands", "refused", "fallbacks", "reengages", "stops", "dose_limited",
-                    "ticks", "stalls", "bed_restarts", "unplanned_timeouts", "skipped_ticks", "paced_windows"):
+                    "ticks", "stalls", "bed_restarts", "unplanned_timeouts", "skipped_ticks", "paced_windows",
+                    "controller_faults"):
             tot[key] += r["stats"].get(key, 0)
         tot["zenoh"] += r["stats"]["transport"] == "zenoh"
         tot["paced"] += bool(r["stats"].get("paced"))
@@ -1520,7 +1540,8 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
           f"zenoh_sessions={tot['zenoh']} ticks={tot['ticks']} wall={wall:.1f}s", file=out)
     print(f"paced_sessions={tot['paced']} paced_kills={tot['paced_kills']} sigstop_stalls={tot['stalls']} "
           f"bed_restarts={tot['bed_restarts']} skipped_ticks={tot['skipped_ticks']} paced_fault_windows={tot['paced_windows']} "
-          f"unplanned_pump_timeouts={tot['unplanned_timeouts']} (handled as pump faults)", file=out)
+          f"unplanned_pump_timeouts={tot['unplanned_timeouts']} (handled as pump faults) "
+          f"paced_controller_faults={tot['controller_faults']} (handled: fall-back)", file=out)
     print("violations per check: " + (", ".join(f"{k}={v}" for k, v in sorted(cats.items())) or "none"), file=out)
     shown = 0
     for r in results:

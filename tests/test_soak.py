@@ -129,6 +129,11 @@ def test_paced_zenoh_session_with_stalls_kills_and_a_bed_restart(tmp_path):
     assert "k_sequence" in tampered("DELETE FROM ticks WHERE k = ?", ks[j])
     assert "device_restarted" in tampered("UPDATE ticks SET mode = 'auto' WHERE k = ?", ks[-2])
     assert "dose_continuity" in tampered("UPDATE ticks SET u = u + 1.0 WHERE k = ?", ks[j])
+    # a controller fault that the closed loop kept acting on
+    a = next(x for x in ticks[1:i_ev] if x["mode"] == "auto")
+    assert "controller_exception" in tampered(
+        "INSERT INTO events (session_id, t_min, wall_s, level, kind, message) "
+        "VALUES (1, ?, 0, 'ALARM_HIGH', 'controller_exception', 'tampered')", a["t_min"])
 
 
 def test_summary_dose_check_against_the_pump_read_back():
