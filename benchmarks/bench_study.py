@@ -68,18 +68,24 @@ def main():
         rs = [paper_grid(pats, "numba", metrics=True) for _ in range(a.repeat)]
         print(f"paper study simulation + fused metrics, numba: wall {_stats([r[0] for r in rs])} s, "
               f"CPU {_stats([r[1] for r in rs])} s")
-    # single configurations of 45 patients (one design, one V), T_u = 5 s
+    # single configurations of 45 patients (one design, one V), T_u = 5 s; the repeats go round the
+    # configurations and engines (not 'repeat' runs of one in a row), so that a burst of interference
+    # from the host (measured: 1.6-1.8x CPU time for 0.1-0.5 s) cannot inflate every run of one of them
+    ns = 1e9 / (len(pats) * 7200)
+    single = {(d, eng): [] for d in PAPER_DESIGNS for eng in engines}
+    for _ in range(a.repeat):
+        for d in PAPER_DESIGNS:
+            for eng in engines:
+                r = run_lanes([Lane(p, d, 1e-4) for p in pats], PAPER, Timing(5.0, None, 1e-4), 0, traces=False,
+                              engine=eng, metrics=eng == "numpy")
+                single[(d, eng)].append((ns * r.sim_seconds, ns * r.sim_cpu_seconds))
     for d in PAPER_DESIGNS:
         line = []
         for eng in engines:
-            rs = [run_lanes([Lane(p, d, 1e-4) for p in pats], PAPER, Timing(5.0, None, 1e-4), 0, traces=False,
-                            engine=eng, metrics=eng == "numpy") for _ in range(a.repeat)]
-            ns = 1e9 / (len(pats) * 7200)
-            ws, cs = [ns * r.sim_seconds for r in rs], [ns * r.sim_cpu_seconds for r in rs]
+            ws, cs = [x[0] for x in single[(d, eng)]], [x[1] for x in single[(d, eng)]]
             line.append(f"{eng} CPU min {min(cs):.1f} / median {statistics.median(cs):.1f}, "
                         f"wall min {min(ws):.1f} / median {statistics.median(ws):.1f}")
         print(f"single config {d.label:<22} 45 patients, T_u 5 s, V 1e-4, ns per patient-step: " + "; ".join(line))
-
 
 if __name__ == "__main__":
     main()
