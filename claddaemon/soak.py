@@ -723,11 +723,15 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     timing = Timing(cfg.session.Tu_s, cfg.session.Ty_s or None, cfg.session.V)
     Tu, Ty = timing.Tu, timing.Ty
     tu_ms = round(cfg.session.Tu_s * 1000)
-    sc = SafetyConfig.from_dict({"marker_period_min": Ty, "on_exit": cfg.pump.on_exit, **cfg.safety})
     from claddaemon.build import build_session
+    from claddaemon.safety.config import daemon_default_limits
 
     session = build_session(cfg)
     u_max = session.u_max
+    # the limits the daemon applies: [safety] over the daemon's defaults (dose per hour and session, time at
+    # u_max: claddaemon.build.build_safety), so a default limit that binds is checked, not a surprise
+    sc = SafetyConfig.from_dict({"marker_period_min": Ty, "on_exit": cfg.pump.on_exit,
+                                 **daemon_default_limits(u_max, cfg.session.duration_min), **cfg.safety})
     cfg_induction = session.scenario.induction_frac
     n_expected = int(round(cfg.session.duration_min * 60000 / tu_ms))
     transport = cfg.transport.kind
@@ -989,8 +993,7 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
         if m == "induction":
             ind = cfg_induction * u_max
             lim = min(ind, room(i), c[i - 1] if i and pump_ev[i - 1] else math.inf)
-            if c[i] > lim + 1e-9 or (sc.dose_per_hour is None and sc.dose_per_session is None and
-                                      abs(c[i] - lim) > 1e-9):
+            if c[i] > lim + 1e-9 or (room(i) > 1.05 * ind + 1e-6 and abs(c[i] - lim) > 1e-9):
                 V.add("induction", f"tick {i}: induction at {c[i]:.4f} mg/min, expected {lim:.4f}")
         if m == "stopped" and c[i] != 0.0:
             V.add("stopped_zero", f"tick {i}: stopped at {c[i]} mg/min")
@@ -1230,8 +1233,9 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
         latched = fails[i] >= M
         lim = min(u_max, room(i), c[i - 1] if pump_ev[i - 1] else math.inf) if i else u_max
         # with dose limits the restarted supervisor's hour ring is rebuilt from the applied rates, so the
-        # room may be a little smaller than the commanded-dose room computed here: check <= only
-        exact = sc.dose_per_hour is None and sc.dose_per_session is None
+        # room may be a little smaller than the commanded-dose room computed here: where the room is near
+        # binding, check <= only
+        exact = room(i) > 1.05 * u_max + 1e-6
         if kind == "manual_rate" and not latched:
             if mode[i] != "manual" or not c[i] <= min(v, lim) + 1e-6 or (exact and abs(c[i] - min(v, lim)) > 1e-6):
                 V.add("command", f"{cm} at tick {i}: mode {mode[i]} rate {c[i]:.4f}, expected manual at {min(v, lim):.4f}")
