@@ -89,7 +89,7 @@ async def run_session(cfg: Config, sim: bool = True, quiet: bool = False,
             from .ctl_server import open_ctl_server
 
             await open_ctl_server(cfg, stack, loop_)
-        res = await _run_loop(loop_, start_k)
+        res = await _run_loop(loop_, start_k, stack)
         code = EXIT_OK
         if res.stopped_by != "completed":
             code = EXIT_INTERRUPTED
@@ -182,18 +182,20 @@ def _resume_loop(loop_: ControlLoop, resume, history, overridden: list[str]) -> 
     return start_k
 
 
-async def _run_loop(loop_: ControlLoop, start_k: int):
-    """Run the loop with SIGINT/SIGTERM asking it to stop; the pump is left in its exit state."""
+async def _run_loop(loop_: ControlLoop, start_k: int, stack: contextlib.AsyncExitStack):
+    """Run the loop with SIGINT/SIGTERM asking it to stop; the pump is left in its exit state.
+
+    The handlers stay until ``stack`` unwinds, after the session is recorded as ended: a signal that arrives while the loop shuts down (the pump's exit state, the
+    record's end) is absorbed, never the default action that would kill the process half-way and
+    leave the session to be resumed (found by the soak: a SIGTERM just after a paced session's last tick)."""
     aloop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             aloop.add_signal_handler(sig, loop_.request_stop, signal.Signals(sig).name)
+            stack.callback(aloop.remove_signal_handler, sig)
     try:
         return await loop_.run(start_k)
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
-                aloop.remove_signal_handler(sig)
         await loop_.shutdown()
 
 

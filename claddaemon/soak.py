@@ -446,6 +446,7 @@ class Run:
     terminated_at: int | None = None  # ... when it was sent SIGTERM
     rerun: bool = False  # the same command re-run after the session ended: must be refused, nothing changed
     bed_killed_at: int | None = None  # the record's last tick k when the bed server was killed under it
+    term_sent_wall: float | None = None  # time.time() just before the SIGTERM was sent (epoch s)
 
 
 def _start_bed_server(cfg_path: Path, bed: str, endpoint: str, log: Path) -> subprocess.Popen:
@@ -498,7 +499,7 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                     continue
             err = workdir / f"daemon{i}.err"
             ts = time.perf_counter()
-            term_at = None
+            term_at = term_wall = None
             with open(err, "w") as ef:
                 p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=ef)
                 killed = None
@@ -508,6 +509,7 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                         while p.poll() is None and max_tick(db) < goal and time.perf_counter() - ts < timeout_s:
                             time.sleep(0.003)
                         if p.poll() is None:
+                            term_wall = time.time()
                             p.send_signal(signal.SIGTERM)
                             term_at = max_tick(db)
                     if target is not None:
@@ -522,7 +524,8 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(30)
-            runs.append(Run(argv, p.returncode, err.read_text(), killed, time.perf_counter() - ts, term_at))
+            runs.append(Run(argv, p.returncode, err.read_text(), killed, time.perf_counter() - ts, term_at,
+                            term_sent_wall=term_wall))
             if target is not None and killed is None:
                 break  # the session ended before the kill: reported by the checker
             last = killed if killed is not None else last
@@ -532,6 +535,22 @@ def run_spec(spec: Spec, workdir: Path, timeout_s: float | None = None) -> dict:
     return {"db": db, "runs": runs, "snapshots": snaps, "bed_stderr": bed_err, "wall_s": time.perf_counter() - t0,
             "planned_kills": planned, "rerun_snapshots": locals().get("snaps_after_rerun"),
             "summary": locals().get("summary")}
+
+
+#: how long after the SIGTERM was sent the session's last tick may have run and the signal still count as having
+#: arrived after the session's end (the loop checks for a stop request at every tick)
+SIGTERM_RACE_S = 0.1
+
+
+def _ended_before_sigterm(r: Run, info, last_tick_wall: float | None, paced: bool, event_kinds: set) -> bool:
+    """True if the SIGTERM of run r arrived after its session had run its last tick: the record says the session
+    completed (not aborted), its last tick ran no later than SIGTERM_RACE_S after the signal was sent, and the
+    run's exit is a completed run's (0, or 5 at paced speed with an overrun).  The daemon absorbs a signal during
+    its shutdown (app._run_loop).  A daemon that ignored the signal and ran on is still reported."""
+    if r.term_sent_wall is None or info is None or info.status != "completed" or last_tick_wall is None:
+        return False
+    ok_exit = r.returncode == 0 or (paced and r.returncode == 5 and "overrun" in event_kinds)
+    return ok_exit and last_tick_wall <= r.term_sent_wall + SIGTERM_RACE_S
 
 
 def _read_summary(workdir: Path) -> dict | None:
@@ -646,8 +665,9 @@ def run_paced(spec: Spec, workdir: Path, db: Path, argv: list, endpoint: str | N
                                            workdir / f"bed{len(bed_snaps)}.err")
                 p, ef, err, ts = start()
             else:  # term
+                term_wall = time.time()
                 p.send_signal(signal.SIGTERM)
-                finish(p, ef, err, ts, terminated_at=max_tick(db))
+                finish(p, ef, err, ts, terminated_at=max_tick(db), term_sent_wall=term_wall)
                 p = None
                 break
         if p is not None:
@@ -741,6 +761,7 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
 
     paced = str(cfg.session.speed) != "max"
     event_kinds = {e["kind"] for e in events}
+    last_wall = float(ticks[-1]["wall_s"]) if ticks else None
     stats["paced"] = paced
     stats["stalls"] = len(run.get("stalls", []))
     # ---- process: exit codes and tracebacks
@@ -755,6 +776,10 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
             if r.returncode != 2 or "--new-session" not in r.stderr:
                 V.add("ends_once", f"run {i}: re-running the command after the session ended: exit {r.returncode} "
                       f"(expected 2, refused with --new-session named): {r.stderr[-300:]!r}")
+        elif r.terminated_at is not None and _ended_before_sigterm(r, info, last_wall, paced, event_kinds):
+            # the signal lost a race with the session's end (a loaded machine, a paced run skipping its last
+            # ticks, or lock-step running the last few): the session completed first, which is no fault
+            stats["sigterm_after_end"] = stats.get("sigterm_after_end", 0) + 1
         elif r.terminated_at is not None:
             stats["sigterms"] = stats.get("sigterms", 0) + 1
             if r.returncode != 4:
@@ -779,7 +804,8 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     # ---- record structure
     if len(sessions) != 1:
         V.add("record", f"{len(sessions)} sessions in the record, expected 1 (resumed, not restarted)")
-    terminated = any(r.terminated_at is not None for r in run["runs"])
+    terminated = any(r.terminated_at is not None and not _ended_before_sigterm(r, info, last_wall, paced, event_kinds)
+                     for r in run["runs"])
     if info.status != ("aborted" if terminated else "completed") or info.ended_wall is None:
         V.add("record", f"session status {info.status!r}, ended {info.ended_wall!r} (SIGTERM: {terminated})")
     if terminated:  # stopped early on purpose: everything up to the stop is checked
@@ -1527,7 +1553,7 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
         skipped.update(r["stats"].get("skipped", {}))
         for key in ("kills", "sigterms", "commands", "refused", "fallbacks", "reengages", "stops", "dose_limited",
                     "ticks", "stalls", "bed_restarts", "unplanned_timeouts", "skipped_ticks", "paced_windows",
-                    "controller_faults"):
+                    "controller_faults", "sigterm_after_end"):
             tot[key] += r["stats"].get(key, 0)
         tot["zenoh"] += r["stats"]["transport"] == "zenoh"
         tot["paced"] += bool(r["stats"].get("paced"))
@@ -1539,7 +1565,8 @@ def soak(sessions: int, hours: float, seed: int, jobs: int = 2, zenoh_every: int
     for kd in KINDS:
         print(f"  {kd:12s} {faults[kd]:5d} / {detected[kd]:5d}", file=out)
     print(f"not applicable: {dict(skipped)}", file=out)
-    print(f"kills={tot['kills']} sigterms+refused_reruns={tot['sigterms']}+{len(results)} commands={tot['commands']} (refused {tot['refused']}) fallbacks={tot['fallbacks']} "
+    print(f"kills={tot['kills']} sigterms+refused_reruns={tot['sigterms']}+{len(results)} "
+          f"sigterms_after_the_end={tot['sigterm_after_end']} commands={tot['commands']} (refused {tot['refused']}) fallbacks={tot['fallbacks']} "
           f"reengages={tot['reengages']} pump_stops={tot['stops']} dose_limited_sessions={tot['dose_limited']} "
           f"zenoh_sessions={tot['zenoh']} ticks={tot['ticks']} wall={wall:.1f}s", file=out)
     print(f"paced_sessions={tot['paced']} paced_kills={tot['paced_kills']} sigstop_stalls={tot['stalls']} "

@@ -146,6 +146,26 @@ def test_summary_dose_check_against_the_pump_read_back():
         assert len(v) == n, (run, v.items)
 
 
+def test_a_sigterm_that_arrives_after_the_end_is_a_race_not_a_fault(tmp_path):
+    """Under load the soak's SIGTERM can reach a daemon whose session has just completed (a paced run skipped its
+    last ticks, or lock-step ran them): no violation.  A daemon whose ticks ran on for seconds after the signal
+    and completed is still reported (it ignored the signal)."""
+    cfg = _cfg(tmp_path, 30.0)
+    code, summary, ticks, _ = _run(cfg)
+    db = Path(cfg.output.record)
+    assert code == 0
+    with SessionRecord(db, readonly=True) as r:
+        [info] = r.sessions()
+    k_last, last_wall = ticks[-1]["k"], ticks[-1]["wall_s"]
+    for sent_before_last_tick, n_violations in ((0.05, 0), (5.0, 2)):
+        run = {"runs": [soak.Run([], 0, "", terminated_at=k_last - 3, term_sent_wall=last_wall - sent_before_last_tick)],
+               "snapshots": [], "summary": summary}
+        v, stats = soak.check_session(db, run, 0)
+        assert len(v.items) == n_violations, (sent_before_last_tick, v.items)
+        assert stats.get("sigterm_after_end", 0) == (1 - n_violations // 2), stats
+    assert {cat for cat, _ in v.items} == {"exit", "record"}
+
+
 def test_soak_script_last_line_and_exit_status(tmp_path):
     p = subprocess.run([sys.executable, str(SOAK_SCRIPT), "--sessions", "1", "--hours", "1", "--seed", "9",
                         "--jobs", "1", "--zenoh-every", "0", "--controllers", "pid,lqg"], capture_output=True,
@@ -532,6 +552,43 @@ def test_sigterm_leaves_the_pump_in_its_exit_state(tmp_path):
         ev = r.events(info.id)
     assert info.status == "aborted" and info.n_ticks >= 2000
     assert [e["kind"] for e in ev[-3:]] == ["mode", "exit", "pump_stopped"]
+
+
+SIGNAL_IN_SHUTDOWN = r"""
+import asyncio, os, signal, sys
+from claddaemon import app
+from claddaemon.config import Config
+from claddaemon.loop.daemon import ControlLoop
+
+real_shutdown = ControlLoop.shutdown
+
+async def shutdown_with_a_signal(self):  # the signal lands after the last tick, while the loop shuts down
+    os.kill(os.getpid(), getattr(signal, sys.argv[2]))
+    await asyncio.sleep(0.05)  # let the event loop see it
+    await real_shutdown(self)
+
+ControlLoop.shutdown = shutdown_with_a_signal
+cfg = Config()
+cfg.set("session", "speed", "max")
+cfg.set("session", "duration_min", 30.0)
+cfg.set("output", "record", sys.argv[1])
+code, _ = asyncio.run(app.run_session(cfg, sim=True, quiet=True))
+print("exit", code)
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_session_shuts_down_cannot_cut_it_short(tmp_path, sig):
+    """A SIGTERM / SIGINT after the last tick, while the pump is put in its exit state and the record ends: the
+    session completed and is recorded so (exit 0, status completed, nothing to resume).  The soak found the
+    process killed by the signal's default action in that window, which left the session to be resumed."""
+    db = tmp_path / "rec.db"
+    p = subprocess.run([sys.executable, "-c", SIGNAL_IN_SHUTDOWN, str(db), sig], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and p.stdout.split()[-2:] == ["exit", "0"], (p.returncode, p.stdout, p.stderr[-2000:])
+    with SessionRecord(db, readonly=True) as r:
+        [info] = r.sessions()
+    assert info.status == "completed" and info.ended_wall is not None and info.n_ticks == 360
 
 
 def test_bad_safety_config_is_refused_before_anything_starts(tmp_path):

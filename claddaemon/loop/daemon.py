@@ -121,6 +121,7 @@ class ControlLoop:
         self._schedule_sp = None  # the scenario set point last sent to the supervisor
         self._started = False
         self._running = False
+        self._finished = False  # the loop has run its last tick (request_stop no longer applies)
         self._ticks_this_run = 0
         self.volume_last: float | None = None  # the pump's delivered volume at the last read-back (mL)
         self.link_event_every = 12  # ticks: at most one "link_refused" event per counter this often
@@ -130,6 +131,10 @@ class ControlLoop:
         self._emergency: asyncio.Task | None = None
 
     def request_stop(self, why: str = "signal") -> None:
+        """Stop at the next tick (SIGINT/SIGTERM, ctl); after the loop has run its last tick it changes
+        nothing: a session that completed stays completed, whatever arrives during its shutdown."""
+        if self._finished:
+            return
         self.result.stopped_by = why
         self._stop.set()
 
@@ -246,6 +251,7 @@ class ControlLoop:
             await self._ticks(k, k_prev, tu_ms, Tu)
         finally:
             self._running = False
+            self._finished = True
         self.result.wall_s = time.perf_counter() - wall0
         return self.result
 
