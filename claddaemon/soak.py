@@ -716,6 +716,16 @@ def _group_faults(bed_faults: list) -> list:
     return out
 
 
+def _check_one_induction(V: "Violations", mode: list, events: list) -> None:
+    """One induction per patient: induction only in the first ticks, started once, never again after a restart."""
+    ind = [i for i, m_ in enumerate(mode) if m_ == "induction"]
+    if ind != list(range(len(ind))):
+        V.add("one_induction", f"induction at ticks {ind[:3]}..{ind[-3:]}: not one block from the start")
+    starts = [e for e in events if e["kind"] == "command" and (e["data"] or {}).get("kind") == "start_induction"]
+    if len(starts) != 1:
+        V.add("one_induction", f"{len(starts)} start_induction commands in the session, expected 1")
+
+
 def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[Violations, dict]:
     """Check the invariants of the (only) session in `db` from the record; `run` (from run_spec) adds the
     process exit checks and the before-kill snapshots.  Returns (violations, stats)."""
@@ -861,13 +871,7 @@ def check_session(db: Path, run: dict | None = None, index: int = -1) -> tuple[V
     # ---- per-tick arrays
     valid = np.array([bool(x["y_valid"]) for x in ticks])
     mode = [x["mode"] for x in ticks]
-    # one induction per patient: induction only in the first ticks, started once, never again after a restart
-    ind = [i for i, m_ in enumerate(mode) if m_ == "induction"]
-    if ind != list(range(len(ind))):
-        V.add("one_induction", f"induction at ticks {ind[:3]}..{ind[-3:]}: not one block from the start")
-    starts = [e for e in events if e["kind"] == "command" and (e["data"] or {}).get("kind") == "start_induction"]
-    if len(starts) != 1:
-        V.add("one_induction", f"{len(starts)} start_induction commands in the session, expected 1")
+    _check_one_induction(V, mode, events)
     u = np.array([np.nan if x["u"] is None else x["u"] for x in ticks])
     y_sp = np.array([np.nan if x["y_sp"] is None else x["y_sp"] for x in ticks])
     sup = [x["extra"]["sup"] for x in ticks]
@@ -1417,13 +1421,7 @@ def _check_paced(V: Violations, stats: dict, ticks: list, events: list, final: d
             if not ok_mode or c[r0] > c[r0 - 1] + TOL:
                 V.add("restart", f"tick {k[r0]}: resumed {was} at {c[r0 - 1]:.4f} -> {now} at {c[r0]:.4f} mg/min "
                       "(expected hold at the last rate, or the fall-back after the grace period)")
-    # ---- one induction per patient
-    ind = [i for i, m_ in enumerate(mode) if m_ == "induction"]
-    if ind != list(range(len(ind))):
-        V.add("one_induction", f"induction at ticks {ind[:3]}..{ind[-3:]}: not one block from the start")
-    starts = [e for e in events if e["kind"] == "command" and (e["data"] or {}).get("kind") == "start_induction"]
-    if len(starts) != 1:
-        V.add("one_induction", f"{len(starts)} start_induction commands in the session, expected 1")
+    _check_one_induction(V, mode, events)
     # ---- rates and dose limits (the account: the read-back rate u_j over [t_j, t_j+1), gaps included)
     if not np.all(np.isfinite(c)) or np.any(c < 0) or np.any(c > u_max * (1 + 1e-12)):
         V.add("u_max", f"commanded rate outside [0, u_max={u_max:g}]")
