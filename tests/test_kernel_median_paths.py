@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from claddaemon.metrics import METRICS, lane_metrics
-from claddaemon.study import kernel, kernel_check
+from claddaemon.study import kernel_check, kernel_metrics
 
 def _scratch(n):
-    return np.empty((2, n), np.uint64), np.empty(kernel._RADIX, np.int64)
+    return np.empty((2, n), np.uint64), np.empty(kernel_metrics._RADIX, np.int64)
 
 
 def test_lower_middle_from_the_bucket_and_from_the_fallback_pass():
@@ -24,7 +24,7 @@ def test_lower_middle_from_the_bucket_and_from_the_fallback_pass():
     for a, found_expected in ((inside, True), (split, False), (sparse, None), (ties, None), (dense, None),
                               (rng.standard_normal(60), True)):  # <= 64 elements: no pass, all sorted
         rs, hist = _scratch(a.size)
-        hi, lo, found = kernel._kth_prev(a, a.size // 2, rs, hist)
+        hi, lo, found = kernel_metrics._kth_prev(a, a.size // 2, rs, hist)
         s = np.sort(a)
         assert found_expected is None or found == found_expected
         assert hi == s[a.size // 2] and (not found or lo == s[a.size // 2 - 1])
@@ -91,7 +91,7 @@ def test_fused_metrics_equal_the_numpy_definitions_on_hard_lanes(T):
     k0 = 60
     Y, ysp = _hard_lanes(T, k0, rng)
     Y = np.concatenate([Y, Y[:8] + 1e-4])  # more lanes than one block, the last block partial
-    assert Y.shape[0] % kernel.LB != 0
+    assert Y.shape[0] % kernel_metrics.LB != 0
     U = rng.uniform(0, 8, Y.shape)
     M, ref = _fused_and_numpy(Y, U, ysp, k0)
     for i, name in enumerate(METRICS):
@@ -107,24 +107,24 @@ def test_fused_metrics_equal_the_numpy_definitions_on_hard_lanes(T):
 @pytest.mark.parametrize("top", [1e-3, 1.0, 512.0, 2.0 ** 16, 1e300])  # the top binade: the offset (the kernels: 512)
 def test_bins_order_as_the_values_do_and_hold_their_edges(top):
     rng = np.random.default_rng(8)
-    edges = np.ldexp(1.0 + np.arange(2 ** kernel._MB) / 2 ** kernel._MB, rng.integers(-26, 18, 2 ** kernel._MB))
+    edges = np.ldexp(1.0 + np.arange(2 ** kernel_metrics._MB) / 2 ** kernel_metrics._MB, rng.integers(-26, 18, 2 ** kernel_metrics._MB))
     edges = np.concatenate([edges, np.nextafter(edges, 0.0)])  # each bin's first value and the one before
     x = np.sort(np.concatenate([rng.standard_normal(1000) * 10.0 ** rng.integers(-12, 9, 1000), edges, -edges,
                                 [0.0, np.inf, -np.inf, 2.0 ** -24, 2.0 ** 16, 1.0, -1.0]]))
-    qlo = kernel._qlo(top)
+    qlo = kernel_metrics._qlo(top)
     zero = np.array([-0.0, 0.0]).view(np.uint64)  # equal values, so either order: -0 just below +0
-    assert (kernel._signed_bin(zero[0], qlo), kernel._signed_bin(zero[1], qlo)) == (kernel._NQ - 1, kernel._NQ)
-    sb = np.array([kernel._signed_bin(b, qlo) for b in x.view(np.uint64)])
-    mb = np.array([kernel._mag_bin(b, qlo) for b in np.abs(x).view(np.uint64)])
-    assert (np.diff(sb) >= 0).all() and sb.min() == 0 and sb.max() == 2 * kernel._NQ - 1
-    assert (np.diff(mb[np.argsort(np.abs(x), kind="stable")]) >= 0).all() and mb.max() == kernel._NQ - 1
-    top_bin = kernel._mag_bin(np.float64(top).view(np.uint64), qlo)
-    assert top_bin >= kernel._NQ - 2 ** kernel._MB  # in the top binade, and half of it one binade below
-    assert kernel._mag_bin(np.float64(top / 2).view(np.uint64), qlo) == top_bin - 2 ** kernel._MB
+    assert (kernel_metrics._signed_bin(zero[0], qlo), kernel_metrics._signed_bin(zero[1], qlo)) == (kernel_metrics._NQ - 1, kernel_metrics._NQ)
+    sb = np.array([kernel_metrics._signed_bin(b, qlo) for b in x.view(np.uint64)])
+    mb = np.array([kernel_metrics._mag_bin(b, qlo) for b in np.abs(x).view(np.uint64)])
+    assert (np.diff(sb) >= 0).all() and sb.min() == 0 and sb.max() == 2 * kernel_metrics._NQ - 1
+    assert (np.diff(mb[np.argsort(np.abs(x), kind="stable")]) >= 0).all() and mb.max() == kernel_metrics._NQ - 1
+    top_bin = kernel_metrics._mag_bin(np.float64(top).view(np.uint64), qlo)
+    assert top_bin >= kernel_metrics._NQ - 2 ** kernel_metrics._MB  # in the top binade, and half of it one binade below
+    assert kernel_metrics._mag_bin(np.float64(top / 2).view(np.uint64), qlo) == top_bin - 2 ** kernel_metrics._MB
     for xi, s, q in zip(x, sb, mb):  # each value lies in its bin's key range, |x| in its magnitude range
-        lo, hi = kernel._key_range(s, s, qlo)
-        assert lo <= kernel._order_key(np.float64(xi).view(np.uint64)) <= hi, xi
-        lo, hi = kernel._mag_range(q, q, qlo)
+        lo, hi = kernel_metrics._key_range(s, s, qlo)
+        assert lo <= kernel_metrics._order_key(np.float64(xi).view(np.uint64)) <= hi, xi
+        lo, hi = kernel_metrics._mag_range(q, q, qlo)
         assert lo <= np.float64(abs(xi)).view(np.uint64) <= hi, xi
 
 
@@ -145,7 +145,7 @@ def test_fused_medians_on_bin_edges(T):
 
 
 def test_rank_zero_has_no_lower_neighbour():
-    hi, lo, found = kernel._kth_prev(np.array([5.0, 1.0, 3.0]), 0, *_scratch(3))
+    hi, lo, found = kernel_metrics._kth_prev(np.array([5.0, 1.0, 3.0]), 0, *_scratch(3))
     assert (hi, lo, found) == (1.0, 1.0, False)
 
 
@@ -157,15 +157,15 @@ def test_select_gives_the_kth_and_orders_around_it():
             s = np.sort(a)
             for k in {0, n // 2, n - 1, int(rng.integers(0, n))}:
                 b = a.copy()
-                x = kernel._select(b, n, k)
+                x = kernel_metrics._select(b, n, k)
                 assert x == s[k] and b[k] == x and (b[:k] <= x).all() and (b[k + 1:] >= x).all()
                 assert np.array_equal(np.sort(b), s)  # a permutation
-                assert kernel._below(b, k, np.uint64(x)) == (s[k - 1] if k > 0 else x)  # (uint64, as in the kernels)
+                assert kernel_metrics._below(b, k, np.uint64(x)) == (s[k - 1] if k > 0 else x)  # (uint64, as in the kernels)
 
 
 def test_bin_edges_are_the_floats_of_the_key_ranges():
-    s = np.arange(2 * kernel._NQ)
-    ends = np.array([[kernel._edge(np.uint64(k)) for k in kernel._key_range(q, q, kernel._QLO)] for q in s])
-    fast = np.array([[kernel._lo_edge(q), kernel._hi_edge(q)] for q in s])
+    s = np.arange(2 * kernel_metrics._NQ)
+    ends = np.array([[kernel_metrics._edge(np.uint64(k)) for k in kernel_metrics._key_range(q, q, kernel_metrics._QLO)] for q in s])
+    fast = np.array([[kernel_metrics._lo_edge(q), kernel_metrics._hi_edge(q)] for q in s])
     assert np.array_equal(ends.view(np.uint64), fast.view(np.uint64))  # bit for bit, -0.0 and the infinities too
     assert fast[0, 0] == -np.inf and fast[-1, 1] == np.inf and (fast[1:, 0] > fast[:-1, 1]).sum() == s.size - 2  # (-0, +0)

@@ -98,13 +98,13 @@ def test_row_medians_equal_numpys(m):
 
 @pytest.mark.parametrize("m", [1, 2, 7, 10, 7140])
 def test_kernel_median_equals_numpys(m):
-    from claddaemon.study import kernel, kernel_check
+    from claddaemon.study import kernel, kernel_check, kernel_metrics
 
     if not kernel.AVAILABLE:
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(m)
     a = rng.standard_normal(m).round(1)
-    rs, hist = np.empty((2, m), np.uint64), np.empty(kernel._RADIX, np.int64)
+    rs, hist = np.empty((2, m), np.uint64), np.empty(kernel_metrics._RADIX, np.int64)
     assert kernel_check.median(a, rs, hist) == np.median(a)
     a[m // 2] = np.nan
     assert np.isnan(kernel_check.median(a, rs, hist))

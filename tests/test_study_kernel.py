@@ -12,7 +12,7 @@ from claddaemon.control.design import PAPER_DESIGNS, ControllerDesign, DesignBas
 from claddaemon.model import NOMINAL
 from claddaemon.scenario import PAPER, Disturbance
 from claddaemon.session import Timing
-from claddaemon.study import kernel, kernel_check
+from claddaemon.study import kernel, kernel_check, kernel_metrics
 from claddaemon.study.engine import Lane, run_lanes
 
 pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed (it is a dependency: "
@@ -243,7 +243,7 @@ def test_kept_lanes_across_blocks_get_the_same_traces_and_every_lane_the_same_me
 
 def test_the_kernels_median_is_numpys_exactly_with_ties_signs_and_any_length():
     rng = np.random.default_rng(5)
-    rs, hist = np.empty((2, 5000), np.uint64), np.empty(kernel._RADIX, np.int64)
+    rs, hist = np.empty((2, 5000), np.uint64), np.empty(kernel_metrics._RADIX, np.int64)
     cases = [np.array([3.0]), np.array([2.0, -1.0]), np.full(4000, 0.25), np.array([0.0, -0.0, 0.0, -0.0]),
              np.array([-np.inf, 1.0, np.inf, 2.0]), np.array([1.0, np.nan, 2.0])]
     for n in (2, 3, 63, 64, 65, 66, 1000, 4999, 5000):

@@ -11,7 +11,7 @@ All parameters are taken from the very controller objects the numpy engine
 builds (control.design.build_controllers), so designs cannot drift apart.
 
 The session metrics (metrics.lane_metrics) are fused too (_block_metrics, on each block's buffers as
-it finishes: see the section's notes below).  Lanes are independent.  They run in blocks of LB lanes side by side: the
+it finishes: study/kernel_metrics.py).  Lanes are independent.  They run in blocks of LB lanes side by side: the
 loop over the block's lanes is the inner one, so the CPU overlaps the independent lanes' work
 (the Hill output's pow, the plant's matrix-vector product, the controller) instead of waiting on
 one lane's dependency chain; the lane-dependent decisions (saturation, anti-windup) are selects,
@@ -33,7 +33,6 @@ call took and whether it came from the cache.
 from __future__ import annotations
 
 import math
-import os
 import struct
 from decimal import Decimal, localcontext
 
@@ -42,49 +41,17 @@ import numpy as np
 from claddaemon.study.kernel_support import _cache_dir_fallback, compile_report, prepare_cache, timed_call  # noqa: F401
 
 prepare_cache()  # (a per-user cache directory if needed; stale cached kernels dropped: kernel_support)
+from claddaemon.study.kernel_metrics import LB, _bits, _block_metrics, _float, _metrics_scratch  # noqa: E402,F401
+
 try:
-    import numba
-    from llvmlite import ir
-    from numba import njit, types
-    from numba.extending import intrinsic
+    from numba import njit
 
     AVAILABLE = True
-    if os.environ.get("NUMBA_CACHE_DIR") and numba.config.CACHE_DIR != os.environ["NUMBA_CACHE_DIR"]:
-        numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # numba was imported before us
-
-    @intrinsic
-    def _bits(typingctx, x):
-        """The IEEE-754 bits of a float64 as an int64 (a bitcast: no memory, vectorisable)."""
-        if x != types.float64:
-            return None
-
-        def codegen(context, builder, sig, args):
-            return builder.bitcast(args[0], ir.IntType(64))
-
-        return types.int64(types.float64), codegen
-
-    @intrinsic
-    def _float(typingctx, i):
-        """The float64 whose IEEE-754 bits are the int64 i (a bitcast)."""
-        if i != types.int64:
-            return None
-
-        def codegen(context, builder, sig, args):
-            return builder.bitcast(args[0], ir.DoubleType())
-
-        return types.float64(types.int64), codegen
-
 except ImportError:  # pragma: no cover - exercised only without numba
     AVAILABLE = False
 
     def njit(*a, **k):
         return lambda f: f
-
-    def _bits(x):
-        return struct.unpack("<q", struct.pack("<d", x))[0]
-
-    def _float(i):
-        return struct.unpack("<d", struct.pack("<q", ((i + 2 ** 63) % 2 ** 64) - 2 ** 63))[0]
 
 from claddaemon.study.kernel_laws import _sat, _windup, apply_jumps, engage, lqg_tick, pid_tick  # noqa: E402,F401
 
@@ -102,7 +69,7 @@ from claddaemon.study.kernel_laws import _sat, _windup, apply_jumps, engage, lqg
 # rounding of t is most of it): 1.3e-13 at most over the float64 range, gamma in [0.1, 20] (the cohort's
 # bounds); 5.5e-15 for the paper's gamma and x <= 5.  numba's cache is keyed on the file of the kernel it
 # compiles: the modules whose cached kernels inline each other's functions (this file, kernel_laws.py,
-# kernel_surface.py) are guarded by a digest of their sources (kernel_support.drop_stale_kernels).
+# kernel_metrics.py, kernel_surface.py) are guarded by a digest of their sources (kernel_support.drop_stale_kernels).
 
 
 def _ln2_parts() -> tuple[float, float]:
@@ -210,9 +177,6 @@ def _sample(nb, df, X, P, unit, z_noise, pb, j, W, yt, ym):
             v = P[2, b] + P[3, b] * r / (1.0 + r)
             yt[b] = v
             ym[b] = v + P[4, b] * z_noise[pb[b], j]
-
-
-LB = 16  # lanes per block (measured: 8 and 16 fastest, 32 and 64 slower: the block state leaves L1)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -424,372 +388,6 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
         _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms)
 
 
-_RADIX = 4096  # buckets per radix-select pass (12 bits: the first pass is the sign and the exponent)
-_SIGN = 0x8000000000000000
-
-
-@njit(cache=True, nogil=True)
-def _select(a, n, k):
-    """The k-th smallest (0-based) of a[:n] (uint64), a reordered so that a[:k] <= a[k] <= a[k + 1:n]: Hoare's
-    quickselect (median-of-three pivots), an insertion sort below 16 elements.  (numba's np.sort took 0.4 us for 13
-    values and 1.7 us for 60: most of the kernels' small picks.)"""
-    lo, hi = 0, n - 1
-    while hi - lo > 16:
-        mid = (lo + hi) >> 1
-        if a[mid] < a[lo]:
-            a[mid], a[lo] = a[lo], a[mid]
-        if a[hi] < a[lo]:
-            a[hi], a[lo] = a[lo], a[hi]
-        if a[hi] < a[mid]:
-            a[hi], a[mid] = a[mid], a[hi]
-        p, i, j = a[mid], lo, hi
-        while i <= j:
-            while a[i] < p:
-                i += 1
-            while a[j] > p:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:  # j < k < i: a[k] is the pivot's value
-            return a[k]
-    for i in range(lo + 1, hi + 1):
-        x, j = a[i], i
-        while j > lo and a[j - 1] > x:
-            a[j] = a[j - 1]
-            j -= 1
-        a[j] = x
-    return a[k]
-
-
-@njit(cache=True, inline="always")
-def _below(a, k, x):
-    """The largest of a[:k] (x if k = 0): after _select(a, n, k), the (k-1)-th smallest."""
-    y = a[0] if k > 0 else x
-    for i in range(1, k):
-        y = a[i] if a[i] > y else y
-    return y
-
-
-@njit(cache=True, nogil=True)
-def _kth_prev(a, k, rs, hist):
-    """(k-th, (k-1)-th smallest, found) of a (finite, 0-based ranks), exactly; found False (the second the first)
-    when the (k-1)-th is not in the k-th's last bucket or k = 0.  Radix select on the _order_keys, 12 bits a pass
-    from the top, the last <= 64 by _select; rs (2, n) uint64, hist (_RADIX,) scratch."""
-    bits, src, dst = a.view(np.uint64), rs[0], rs[1]
-    for i in range(a.shape[0]):
-        src[i] = _order_key(bits[i])
-    m, shift, mask = a.shape[0], 52, np.uint64(_RADIX - 1)
-    while m > 64 and shift >= 0:
-        sh = np.uint64(shift)
-        hist[:] = 0
-        for i in range(m):
-            hist[(src[i] >> sh) & mask] += 1
-        bkt, c = _bucket(hist, _RADIX, k, False)[1:]
-        k, ub, cnt = k - c, np.uint64(bkt), 0
-        for i in range(m):
-            x = src[i]
-            dst[cnt] = x
-            cnt += ((x >> sh) & mask) == ub
-        m, src, dst, shift = cnt, dst, src, shift - 12
-    x = _select(src, m, k)  # in the k-th's bucket; every element below it is below all of these
-    return _edge(x), _edge(_below(src, k, x)), k > 0
-
-
-@njit(cache=True, nogil=True)
-def _kth2(a, k, rs, hist):
-    """(k-th, (k-1)-th) smallest of a (finite, k >= 1), exactly: _kth_prev, else a pass for the largest below."""
-    hi, lo, found = _kth_prev(a, k, rs, hist)
-    if found:
-        return hi, lo
-    below, lo = 0, -np.inf  # the (k-1)-th is the largest value below the k-th, or the k-th itself (ties)
-    for i in range(a.shape[0]):
-        below += a[i] < hi
-        lo = max(lo, a[i] if a[i] < hi else -np.inf)
-    return hi, (lo if below >= k else hi)
-
-
-# --- The fused session metrics (metrics.lane_metrics; issue #27): a block's lanes side by side, in its own buffers
-# (PE over the marker, collected values over u); the medians from histograms of the float64 bits per lane (PE's
-# also gives |PE|'s), a pass collecting the values in the median's bins and a selection among those few: exact.
-
-_MB = 5  # mantissa bits per bin: 32 bins per binade (each bin 1/64-1/32 of the values it holds)
-_NB = 20  # binades, the same for every lane (no pass for its largest |x|): |x| in [2^-10, 2^10) (PE in %)
-_NQ = _NB << _MB  # bins of |x|; x has 2 _NQ; smaller |x| share the two bins next to zero, larger the end bins
-_MAG = 0x7FFFFFFFFFFFFFFF
-_SORT_MAX = 96  # a collected bucket up to this size is selected (_select); a larger one radix-selected (_kth_prev)
-
-
-def _qlo(top: float) -> int:
-    """The bin offset for values |x| <= top (>= 0): the top bins hold top's binade."""
-    q = ((struct.unpack("<Q", struct.pack("<d", top))[0] >> 52) + 1 << _MB) - _NQ
-    return q if q > 0 else 0
-
-
-_QLO = _qlo(512.0)  # the kernels' offset: the top binade [512, 1024) %
-
-
-@njit(cache=True, inline="always")
-def _mag_bin(bits, qlo):
-    """|x|'s bin 0.._NQ-1 from x's bits (uint64): exponent and top _MB mantissa bits less qlo, clamped (monotone)."""
-    q = np.int64((bits & np.uint64(_MAG)) >> np.uint64(52 - _MB)) - qlo
-    q = q if q > 0 else 0
-    return q if q < _NQ - 1 else _NQ - 1
-
-
-@njit(cache=True, inline="always")
-def _signed_bin(bits, qlo):
-    """x's bin 0..2 _NQ-1, monotone: _NQ + q for x >= 0 (+0 too), _NQ - 1 - q below (q = _mag_bin, |x|'s bin)."""
-    return _NQ + (_mag_bin(bits, qlo) ^ -np.int64(bits >> np.uint64(63)))
-
-
-@njit(cache=True, inline="always")
-def _mag_range(qa, qb, qlo):
-    """(lo, hi): the magnitude bits (x's bits & _MAG) of the values in |x|-bins qa..qb."""
-    lo = 0 if qa == 0 else (qa + qlo) << (52 - _MB)
-    hi = _MAG if qb == _NQ - 1 else ((qb + 1 + qlo) << (52 - _MB)) - 1
-    return np.uint64(lo), np.uint64(hi)
-
-
-@njit(cache=True, inline="always")
-def _order_key(bits):
-    """x's bits as an unsigned integer that orders as x does (negatives: all bits flipped; else the sign set)."""
-    return bits ^ (np.uint64(np.int64(bits) >> 63) | np.uint64(_SIGN))
-
-
-@njit(cache=True, inline="always")
-def _key_range(sa, sb, qlo):
-    """(lo, hi): the _order_key range of the values in x-bins sa..sb."""
-    sg, mag = np.uint64(_SIGN), np.uint64(_MAG)
-    lo = _mag_range(sa - _NQ, sa - _NQ, qlo)[0] | sg if sa >= _NQ else mag - _mag_range(_NQ - 1 - sa, _NQ - 1 - sa, qlo)[1]
-    hi = _mag_range(sb - _NQ, sb - _NQ, qlo)[1] | sg if sb >= _NQ else mag - _mag_range(_NQ - 1 - sb, _NQ - 1 - sb, qlo)[0]
-    return lo, hi
-
-
-@njit(cache=True, nogil=True)
-def _bucket(hist, nbin, k, two):
-    """(lo, hi, below): bins lo..hi hold the k-th smallest (0-based) and, if two, the (k-1)-th; below: in bins < lo."""
-    c = b = 0
-    for b in range(nbin):
-        if c + hist[b] > k:
-            break
-        c += hist[b]
-    lo, below = b, c
-    if two and k == c:  # the (k-1)-th is the largest of the nearest non-empty bin below
-        lo = b - 1
-        while hist[lo] == 0:
-            lo -= 1
-        below = c - hist[lo]
-    return lo, b, below
-
-
-@njit(cache=True, nogil=True)
-def _pick(buf, n, k, two, rs, hist):
-    """The k-th smallest of buf[:n] or, if two, its mean with the (k-1)-th, exactly (_select, _kth_prev or _kth2)."""
-    if n <= _SORT_MAX:  # (selected as keys)
-        bits, keys = buf[:n].view(np.uint64), rs[0]
-        for i in range(n):
-            keys[i] = _order_key(bits[i])
-        x = _select(keys, n, k)
-        return (_edge(_below(keys, k, x)) + _edge(x)) / 2.0 if two else _edge(x)
-    if not two:
-        return _kth_prev(buf[:n], k, rs, hist)[0]
-    hi, lo = _kth2(buf[:n], k, rs, hist)
-    return (lo + hi) / 2.0
-
-
-@njit(cache=True, nogil=True)
-def _metrics_scratch(m, thc):
-    """For a window of m ticks (0: none) and its centred times thc (h): (S (6, LB) sums and MDPE, H (LB, 2 _NQ)
-    histograms, C counts, R key ranges, K ranks (LB each), rs (2, m) and hist (_RADIX,) radix scratch, sum thc,
-    sum thc^2)."""
-    st = s2 = 0.0
-    for j in range(thc.shape[0]):
-        s2 += thc[j] * thc[j]
-        st += thc[j]
-    return (np.empty((6, LB)), np.empty((LB, 2 * _NQ), np.int32), np.empty((2, LB), np.int64), np.empty((4, LB), np.uint64),
-            np.empty((2, LB), np.int64), np.empty((2, m), dtype=np.uint64), np.empty(_RADIX, np.int32), st, s2)
-
-
-@njit(cache=True, nogil=True)
-def _block_sums(YB, UB, nb, ysp, k0, thc, S):
-    """PE (%) of the block's window over YB's rows k0.. (in place), and per lane into S: sum |PE|, sum |PE| thc,
-    ticks with |PE| <= 10 %, sum u over the session, NaN seen (> 0).  Each lane's sums in tick order."""
-    T = YB.shape[0]
-    S[:, :] = 0.0
-    for k in range(T):
-        for b in range(nb):
-            S[3, b] += UB[k, b]
-    sa, sat, band, nan = S[0], S[1], S[2], S[4]
-    for j in range(T - k0):
-        ys, tj, v = ysp[k0 + j], thc[j], YB[k0 + j]
-        for b in range(nb):
-            p = (v[b] - ys) * 100.0 / ys
-            v[b] = p
-            a = abs(p)
-            sa[b] += a
-            sat[b] += a * tj
-            band[b] += 1.0 if a <= 10.0 else 0.0
-            nan[b] += 0.0 if p == p else 1.0  # pe is NaN where y is; then so are |pe| and |pe - mdpe|
-
-
-@njit(cache=True, nogil=True)
-def _collect(V, W, k0, nb, R, C, B, T, x, ape):
-    """Into lane b's part of B the values keyed in R (C counts): x (R[0:2]) from b T up, |x| (ape: R[2:4]) from (b+1) T down."""
-    for j in range(k0, V.shape[0]):
-        for b in range(nb):
-            bt = W[j, b]
-            if x and _order_key(bt) - R[0, b] <= R[1, b]:  # few are: a branch, well predicted
-                B[b * T + C[0, b]] = V[j, b]
-                C[0, b] += 1
-            if ape and (bt & np.uint64(_MAG)) - R[2, b] <= R[3, b]:
-                C[1, b] += 1
-                B[(b + 1) * T - C[1, b]] = abs(V[j, b])
-
-
-@njit(cache=True, inline="always")
-def _mag_bucket(hist, h, two, qlo, R, K, b):
-    """|x|'s bins of the median (_bucket on its histogram) as magnitude bits R[2, b] + 0..R[3, b], rank K[1, b]: their count."""
-    lo, hi, below = _bucket(hist, _NQ, h, two)
-    a, z = _mag_range(lo, hi, qlo)
-    R[2, b], R[3, b], K[1, b] = a, z - a, h - below
-    return hist[lo:hi + 1].sum()
-
-
-@njit(cache=True, inline="always")
-def _edge(key):
-    """The float of an _order_key (NaN's: +-inf, for the clamped end bins' edges)."""
-    f = _float(np.int64(key ^ np.uint64(_SIGN) if key & np.uint64(_SIGN) else ~key))
-    return f if f == f else (math.inf if key & np.uint64(_SIGN) else -math.inf)
-
-
-@njit(cache=True, inline="always")
-def _lo_edge(s):
-    """The smallest float of x-bin s (-inf for the bottom end bin): _edge(_key_range(s, s, _QLO)[0]), fewer steps."""
-    q = s - _NQ if s >= _NQ else _NQ - 1 - s  # |x|'s bin
-    if s >= _NQ:
-        return 0.0 if q == 0 else _float((q + _QLO) << (52 - _MB))
-    return -math.inf if q == _NQ - 1 else -_float(((q + 1 + _QLO) << (52 - _MB)) - 1)
-
-
-@njit(cache=True, inline="always")
-def _hi_edge(s):
-    """The largest float of x-bin s (inf for the top end bin): _edge(_key_range(s, s, _QLO)[1]), fewer steps."""
-    q = s - _NQ if s >= _NQ else _NQ - 1 - s
-    if s >= _NQ:
-        return math.inf if q == _NQ - 1 else _float(((q + 1 + _QLO) << (52 - _MB)) - 1)
-    return -0.0 if q == 0 else -_float((q + _QLO) << (52 - _MB))
-
-
-@njit(cache=True, nogil=True)
-def _dev_bracket(hs, c0, h, two):
-    """(lo, hi): at most h - two of the values x have |x - c0| < lo and more than h have it <= hi (c0 finite); x's
-    histogram hs (_signed_bin, upper half folded to |x|'s) taken bin by bin outward from c0's, the nearer side first."""
-    kk, s0, lo = h - 1 if two else h, _signed_bin(np.float64(c0).view(np.uint64), _QLO), 0.0
-    a, z = s0 - 1, s0 + 1  # bins a + 1..z - 1 are in, c values
-    c = hs[s0] - (hs[2 * _NQ - 1 - s0] if s0 >= _NQ else 0)
-    dl = c0 - _hi_edge(a) if a >= 0 else math.inf  # every value outside is >= min(dl, dr) off (each side's
-    dr = _lo_edge(z) - c0 if z < 2 * _NQ else math.inf  # recomputed only when that side moves)
-    while True:
-        if c <= kk:
-            lo = min(dl, dr)
-        if c > h:
-            return lo, max(lo, c0 - _lo_edge(a + 1), _hi_edge(z - 1) - c0)
-        if z >= 2 * _NQ or (a >= 0 and dl <= dr):
-            c += hs[a] - (hs[2 * _NQ - 1 - a] if a >= _NQ else 0)
-            a -= 1
-            dl = c0 - _hi_edge(a) if a >= 0 else math.inf
-        else:
-            c += hs[z] - (hs[2 * _NQ - 1 - z] if z >= _NQ else 0)
-            z += 1
-            dr = _lo_edge(z) - c0 if z < 2 * _NQ else math.inf
-
-
-@njit(cache=True, nogil=True)
-def _collect_dev(V, k0, nb, c, R, C, B, T):
-    """d = |x - c[b]| of lane b's values: how many have d's bits below R[0, b] into C[0, b], those keyed R[0, b] + 0..
-    R[1, b] into B from (b + 1) T down (C[1, b] counts)."""
-    for j in range(k0, V.shape[0]):
-        hit = 0  # lanes of the row with a value to collect (few rows have one)
-        for b in range(nb):
-            key = np.uint64(_bits(abs(V[j, b] - c[b])))
-            C[0, b] += key < R[0, b]
-            hit += key - R[0, b] <= R[1, b]
-        for b in range(nb if hit else 0):
-            d = abs(V[j, b] - c[b])
-            if np.uint64(_bits(d)) - R[0, b] <= R[1, b]:
-                C[1, b] += 1
-                B[(b + 1) * T - C[1, b]] = d
-
-
-@njit(cache=True, nogil=True)
-def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
-    """Medians of PE, |PE| and |PE - MDPE| (PE in V's rows k0..; left PE or |PE - MDPE|) into M[ln, 1], 0, 5; B: scratch."""
-    T = V.shape[0]
-    h, two, W = (T - k0) // 2, (T - k0) % 2 == 0, V.view(np.uint64)
-    for b in range(nb):
-        H[b, :] = 0
-    hf, w = H.reshape(H.size), np.uint64(H.shape[1])
-    for j in range(k0, T):
-        for b in range(nb):
-            hf[np.uint64(b) * w + np.uint64(_signed_bin(W[j, b], _QLO))] += 1  # (unsigned: no wraparound code)
-    one = True  # PE's and |PE|'s bins collected in one pass (their values fit in the lane's part of B)
-    for b in range(nb):  # the bins of the two medians, as ranges of keys
-        hs = H[b]
-        slo, shi, sbelow = _bucket(hs, 2 * _NQ, h, two)
-        lo, hi = _key_range(slo, shi, _QLO)
-        R[0, b], R[1, b], K[0, b], C[0, b], C[1, b], n0 = lo, hi - lo, h - sbelow, 0, 0, hs[slo:shi + 1].sum()
-        for q in range(_NQ):  # |x|'s histogram into the upper half: bin q holds x's _NQ + q, _NQ - 1 - q
-            hs[_NQ + q] += hs[_NQ - 1 - q]
-        one &= n0 + _mag_bucket(hs[_NQ:], h, two, _QLO, R, K, b) <= T
-    _collect(V, W, k0, nb, R, C, B, T, True, one)
-    mdpe = S[5]
-    for b in range(nb):  # PE's median, then |PE - MDPE|'s bracket from PE's histogram (a NaN lane: every value)
-        mdpe[b] = _pick(B[b * T:], C[0, b], K[0, b], two, rs, hist)
-        R[0, b], R[1, b] = 0, _MAG
-        if S[4, b] == 0.0 and abs(mdpe[b]) < math.inf:
-            lo, hi = _dev_bracket(H[b], mdpe[b], h, two)
-            R[0, b], R[1, b] = _bits(lo), _bits(hi) - _bits(lo)
-    if not one:
-        _collect(V, W, k0, nb, R, C, B, T, False, True)
-    for b in range(nb):
-        M[b0 + b, 0] = _pick(B[(b + 1) * T - C[1, b]:], C[1, b], K[1, b], two, rs, hist)
-    for _ in range(2):  # (a second pass only if a lane's bracket missed: that lane takes every value)
-        C[:, :nb] = 0
-        ok = True
-        _collect_dev(V, k0, nb, mdpe, R, C, B, T)
-        for b in range(nb):
-            if C[0, b] > h - two or C[0, b] + C[1, b] <= h:
-                R[0, b], R[1, b], ok = 0, _MAG, False
-        if ok:
-            break
-    for b in range(nb):
-        M[b0 + b, 1] = mdpe[b]
-        M[b0 + b, 5] = _pick(B[(b + 1) * T - C[1, b]:], C[1, b], h - C[0, b], two, rs, hist)
-
-
-@njit(cache=True, nogil=True)
-def _block_metrics(YB, UB, nb, b0, ysp, k0, thc, M, ms):
-    """metrics.lane_metrics of lanes b0..b0+nb into M[ln] (METRICS order): YB, UB (ticks, LB) marker and rate (both
-    overwritten), window ticks k0.., thc (h) centred, ms _metrics_scratch; a NaN marker: NaN medians."""
-    S, H, C, R, K, rs, hist, st, s2 = ms
-    T = YB.shape[0]
-    m = T - k0
-    _block_sums(YB, UB, nb, ysp, k0, thc, S)
-    _block_medians(YB, UB.reshape(UB.size), k0, nb, S, H, C, R, K, rs, hist, M, b0)
-    for b in range(nb):
-        ln = b0 + b
-        M[ln, 2] = S[3, b] / T
-        M[ln, 6] = (S[1, b] - S[0, b] / m * st) / s2
-        M[ln, 7] = 100.0 * S[2, b] / m
-        if S[4, b] > 0.0:  # a NaN marker in the window
-            M[ln, 0] = M[ln, 1] = M[ln, 5] = np.nan
-        M[ln, 3], M[ln, 4] = M[ln, 1], M[ln, 0]
 
 
 #: the compiled lane loops by name: a controller kind's StudyKernel.loop (control/kinds.py) picks one;

@@ -1,11 +1,11 @@
 """Entry points to the compiled kernels' metrics for tests and benchmarks (compiled per process: not cached,
-so they can never run a stale copy of study/kernel.py's functions)."""
+so they can never run a stale copy of study/kernel_metrics.py's functions)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from claddaemon.study.kernel import LB, _block_metrics, _metrics_scratch, _pick, njit
+from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, _pick, njit
 
 
 @njit(nogil=True)
@@ -20,7 +20,7 @@ def median(a, rs, hist):
 
 @njit(nogil=True)
 def median_finite(a, rs, hist):
-    """np.median of an array without NaN, as the kernels take it (kernel._pick: a sort or a radix select)."""
+    """np.median of an array without NaN, as the kernels take it (kernel_metrics._pick: a sort or a radix select)."""
     return _pick(a, a.shape[0], a.shape[0] // 2, a.shape[0] % 2 == 0, rs, hist)
 
 
