@@ -6,7 +6,7 @@ population with each model's published variability, and prints the simulation's 
 CPU time, the wall time and the load (the machine is shared: run it under `taskset -c 1`).
 
     taskset -c 1 python benchmarks/bench_benchmark.py [--n 10000] [--model paper|bis] [--repeat 2]
-        [--engines numba,numpy]
+        [--engines numba,numpy] [--metrics fused,numpy]
 
 --model paper: Schnider + the paper's PD on the compiled kernel (T_u 5 s, V 1e-6, no profile);
 --model bis: Eleveld + Minto + Bouillon BIS, remifentanil 0.25 ug/kg/min, struys2004 (the compiled
@@ -14,6 +14,10 @@ surface loops, study/kernel_surface.py, or the numpy engine).
 --engines: the engines to run, interleaved within each repeat (numba, numpy, numba, numpy, ...), and the
 ratio of their simulation CPU times per repeat (numpy / numba: the kernel's speed-up, measured in the same
 run under the same load).
+--metrics (numba engine): the benchmark metrics' paths to time, interleaved with a run without them (the
+simulation alone) in each repeat: fused (in the compiled loops, study/kernel_bench.py) and numpy (from the
+traces, metrics.benchmark_metrics); each one's cost is its run's CPU less the run without metrics, printed as
+a share of that run's simulation CPU (issue 27 item 1: at most 30 %).
 """
 
 from __future__ import annotations
@@ -53,19 +57,40 @@ def main(argv=None) -> int:
     ap.add_argument("--model", choices=["paper", "bis"], default="paper")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--engines", default="numba", help="comma-separated: numba, numpy (interleaved)")
+    ap.add_argument("--metrics", default="fused,numpy", help="numba engine: comma-separated fused, numpy ('': off)")
     a = ap.parse_args(argv)
     engines = a.engines.split(",")
     pats, sc, tm, basis = setup(a.model, a.n)
     designs = [DEFAULT_DESIGNS[k] for k in ("pid", "lqg", "ilqg")]
     if "numba" in engines:  # compile or load the kernels outside the timing
         run_benchmark(pats[:3], designs, sc, tm, basis=basis, keep=1, engine="numba")
+    paths = [m for m in a.metrics.split(",") if m] if "numba" in engines else []
     for r in range(a.repeat):
         sims = {}
         for eng in engines:
             _one(r, a, pats, designs, sc, tm, basis, eng, sims)
         if len(sims) == 2:
             print(f"[{r}] numpy / numba simulation CPU: {sims['numpy'] / sims['numba']:.2f}x")
+        if paths:
+            _shares(r, a, pats, designs, sc, tm, basis, paths)
     return 0
+
+
+def _shares(r, a, pats, designs, sc, tm, basis, paths) -> None:
+    """The benchmark metrics' cost on the kernel, per path: run CPU less the run without them, over its simulation."""
+    base = None
+    for path in ["none", *paths]:
+        load0 = os.getloadavg()[0]
+        res = run_benchmark(pats, designs, sc, tm, basis=basis, keep=200, engine="numba",
+                            bench_metrics={"fused": "auto"}.get(path, path))
+        if path == "none":
+            base = res
+            continue
+        cost = res.cpu_seconds - base.cpu_seconds
+        print(f"[{r}] {a.model} benchmark metrics {path}: {cost:.3f} s CPU = {100 * cost / base.sim_cpu_seconds:.0f} % "
+              f"of the simulation ({base.sim_cpu_seconds:.3f} s; run without metrics {base.cpu_seconds:.3f} s, with "
+              f"{res.cpu_seconds:.3f} s, its simulation {res.sim_cpu_seconds:.3f} s); load {load0:.1f} -> "
+              f"{os.getloadavg()[0]:.1f}", flush=True)
 
 
 def _one(r, a, pats, designs, sc, tm, basis, eng, sims) -> None:

@@ -90,13 +90,18 @@ def marker_falls(p: Patient) -> bool:
 def run_benchmark(patients: list[Patient], designs: list[ControllerDesign], scenario: Scenario, timing: Timing,
                   seed: int = 0, basis: DesignBasis | None = None, engine: str | None = None,
                   chunk_lanes: int = BENCH_CHUNK_LANES, keep: int = 200, induction_end_min: float = INDUCTION_WINDOW_MIN,
-                  progress=None, study_metrics: bool = False) -> BenchmarkResult:
+                  progress=None, study_metrics: bool = False, bench_metrics: str = "auto") -> BenchmarkResult:
     """Every (design, patient) session; metrics of every lane, traces of the first `keep` patients.
 
     The metric signal is scenario.metric_signal ("measured": what the controller saw, through the
     monitor model; "true": the patient's marker with the stimulus).  progress(fraction, label).
     study_metrics: also the study's session metrics (metrics.METRICS) of every lane (`claddaemon tune`).
+    bench_metrics: "auto" (on the numba engine fused in the compiled loops, study/kernel_bench.py, else from the
+    traces), "numpy" (from the traces by metrics.benchmark_metrics, the reference) or "none" (no benchmark metrics:
+    the simulation alone, benchmarks/bench_benchmark.py).
     """
+    if bench_metrics not in ("auto", "numpy", "none"):
+        raise ValueError(f"bench_metrics must be auto, numpy or none, not {bench_metrics!r}")
     if not designs or not patients:
         raise ValueError("a benchmark needs at least one design and one patient")
     falls = {marker_falls(p) for p in patients}
@@ -118,17 +123,20 @@ def run_benchmark(patients: list[Patient], designs: list[ControllerDesign], scen
     used = engine or ("numpy" if needs_reference_engine(scenario, {p.model for p in patients})
                       or any(not d.spec.kernel for d in designs)
                       else default_engine())
+    fused = bench_metrics == "auto" and used == "numba"
+    spec = (induction_end_min, falling, windows, scenario.induction_min)  # benchmark_metrics' windows
     for s in range(0, P, per):
         chunk = patients[s:s + per]
         lanes = [Lane(p, d, timing.V) for d in designs for p in chunk]
         # the session metrics of the paper are not the benchmark's: computed only when asked (tune pools them)
-        r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=used, metrics=study_metrics)
+        r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=used, metrics=study_metrics,
+                      bench=spec if fused else None)
         sim += r.sim_seconds
         sim_cpu += r.sim_cpu_seconds
         ysig = r.y if scenario.metric_signal == "measured" else r.y_true
         yl = np.ascontiguousarray(ysig.T)  # (lanes, ticks)
         ul = np.ascontiguousarray(r.u.T)
-        m = benchmark_metrics(plan.t, yl, plan.y_sp, ul, induction_end_min, falling, windows, scenario.induction_min)
+        m = r.bench if fused else ({} if bench_metrics == "none" else benchmark_metrics(plan.t, yl, plan.y_sp, ul, *spec))
         n = len(chunk)
         for k, v in m.items():
             metrics.setdefault(k, np.empty((D, P)))[:, s:s + n] = v.reshape(D, n)

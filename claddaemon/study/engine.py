@@ -35,6 +35,7 @@ from ..scenario import Scenario
 from ..session import SessionPlan, Timing, control_step, saturate
 from . import kernel as _kernel
 from . import surface as _surface
+from . import kernel_bench as _kbench
 from ..metrics import METRICS, lane_metrics, session_metrics
 from ..monitor import MonitorStream, monitor_model, shaped_noise
 
@@ -122,6 +123,7 @@ class LaneResults:
     sim_cpu_seconds: float = 0.0  # the same as CPU time of this thread (robust on a loaded machine)
     summaries: dict = dataclasses.field(default_factory=dict)  # {(design, T_u s, V): plots.TraceSummary}
     stored: np.ndarray | None = None  # lanes whose traces y, u hold (their columns); None: every lane
+    bench: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # run_lanes(bench=...): fused, (n,) each
 
     @property
     def patient_steps(self) -> int:
@@ -241,11 +243,14 @@ def _monitor_parts(lanes: list[Lane], plan: SessionPlan, seed: int):
 
 def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int = 0,
               basis: DesignBasis | None = None, traces: bool = True, estimator: str = "steady",
-              progress=None, engine: str | None = None, metrics: bool = True) -> LaneResults:
+              progress=None, engine: str | None = None, metrics: bool = True, bench: tuple | None = None) -> LaneResults:
     """Simulate all lanes (same timing) through the scenario.
 
     engine: "numba" | "numpy" | None (default_engine()).  metrics=False: no session metrics (either
-    engine), the simulation alone (benchmarks/bench_study.py; study.benchmark computes its own).  progress(fraction) is
+    engine), the simulation alone (benchmarks/bench_study.py; study.benchmark computes its own).  bench: metrics.
+    benchmark_metrics' (induction_end_min, falling, disturbances, closed_from_min): the compiled loops also compute
+    the lanes' benchmark metrics from their block buffers (LaneResults.bench; the numpy engine ignores it: the
+    caller computes them from the traces, metrics.benchmark_metrics).  progress(fraction) is
     called about 20 times during the run if given (numpy engine; the kernel
     reports once per family).
     """
@@ -292,8 +297,8 @@ def run_lanes(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int =
             raise ValueError(f"--engine numba runs only the paper's steady-state estimator (--estimator steady), not "
                              f"{estimator!r}; use --engine numpy (the default for that estimator)")
         if _surface.wanted(patients, scenario):
-            return _run_surface(lanes, scenario, timing, seed, basis, traces, progress, metrics)
-        return _run_kernel(lanes, scenario, timing, seed, basis, traces, progress, metrics)
+            return _run_surface(lanes, scenario, timing, seed, basis, traces, progress, metrics, bench)
+        return _run_kernel(lanes, scenario, timing, seed, basis, traces, progress, metrics, bench)
     plan = SessionPlan(scenario, timing)
     n = len(lanes)
     plant = Plant([ln.patient for ln in lanes])
@@ -374,8 +379,17 @@ def traced_lanes(traces, n: int) -> np.ndarray:
     return np.asarray(traces, dtype=np.int64)
 
 
+def _bench_args(plan: SessionPlan, scenario: Scenario, bench, n: int) -> tuple:
+    """(BM, kernel_bench.bench_plan) for run_lanes' bench (no rows if None) and the bench dict's names."""
+    if bench is None:
+        return _kbench.no_bench(plan.n_ticks), ()
+    bp = _kbench.bench_plan(plan.t, plan.y_sp, *bench, mtrue=scenario.metric_signal == "true")
+    names = _kbench.bench_names(len(bench[2]))
+    return (np.empty((n, len(names))), bp), names
+
+
 def _run_surface(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis,
-                 traces, progress=None, want_metrics: bool = True) -> LaneResults:
+                 traces, progress=None, want_metrics: bool = True, bench=None) -> LaneResults:
     """run_lanes on the surface loops (study/surface.py): the model library's BIS PDs, remifentanil,
     stimulation profiles and monitor models.  traces as _run_kernel; the session metrics (if wanted)
     from the traces (metrics.lane_metrics), all of them kept for it."""
@@ -390,22 +404,24 @@ def _run_surface(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: in
     want_yt = traces is True or scenario.metric_signal == "true"
     z = patient_noise(pats, plan, seed)
     nscale = lane_noise_sd(lanes, timing, scenario)
+    bargs, bnames = _bench_args(plan, scenario, bench, n)
     Y, U, YT, sim_s, sim_c = _surface.simulate(
         plan, pats, pat, z, nscale, u_max, scenario.induction_frac * u_max, groups, lane_column(lanes, "design"),
-        stored, want_yt, progress)
+        stored, want_yt, progress, bargs)
+    bm = {k: bargs[0][:, i].copy() for i, k in enumerate(bnames)}
     metrics = {}
     if want_metrics:
         metrics = lane_metrics(plan.t, Y if scenario.metric_signal == "measured" else YT, plan.y_sp, U,
                                ~plan.induction)
     rows = req if stored.size == n else np.arange(req.size)  # the requested lanes' rows of Y, U
     if not rows.size:
-        return LaneResults(lanes, timing, plan, metrics, None, None, None, None, sim_s, sim_c, stored=req)
+        return LaneResults(lanes, timing, plan, metrics, None, None, None, None, sim_s, sim_c, stored=req, bench=bm)
 
     def sel(a):
         return a.T if rows.size == a.shape[0] else a[rows].T
 
     return LaneResults(lanes, timing, plan, metrics, sel(Y), sel(YT) if (want_yt and traces is True) else None,
-                       sel(U), None, sim_s, sim_c, stored=None if traces is True else req)
+                       sel(U), None, sim_s, sim_c, stored=None if traces is True else req, bench=bm)
 
 
 def _bind_lanes(groups, lanes: list[Lane], scenario: Scenario, plant: Plant) -> bool:
@@ -456,7 +472,7 @@ def fused_metrics(plan: SessionPlan) -> bool:
 
 
 def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int, basis: DesignBasis,
-                traces, progress=None, want_metrics: bool = True) -> LaneResults:
+                traces, progress=None, want_metrics: bool = True, bench=None) -> LaneResults:
     """run_lanes on the compiled kernels: same controllers, noise, plan.
 
     traces: True (every lane's y, u, y_true), False (none) or an array of lane indices whose
@@ -504,6 +520,7 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     thc = th - th.mean() if fused else np.zeros(0)
     M = np.empty((n, len(METRICS)) if fused else (0, len(METRICS)))
     setting = KernelSetting(timing.Tu, ysp)
+    (BM, bplan), bnames = _bench_args(plan, scenario, bench, n)
     common = (Ad, Bd, x50, gam, e0, emax, unit, z_noise)
     sim_s = sim_c = 0.0
     for gi, (ctrl, sl) in enumerate(groups):
@@ -514,7 +531,8 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
         kern = lanes[int(idx[0])].design.spec.kernel  # the family's StudyKernel (one per family)
         fam = kern.arguments(ctrl, setting)
         fn, name = _kernel.LOOPS[kern.loop], f"{kern.loop}_kernel"
-        tail = (Y, U, YT, want_yt, rowmap[idx], Mg, k0, thc, scenario.metric_signal == "true")
+        BMg = BM[sl] if isinstance(sl, slice) or not BM.shape[0] else np.empty((idx.size, BM.shape[1]))
+        tail = (Y, U, YT, want_yt, rowmap[idx], Mg, k0, thc, scenario.metric_signal == "true", BMg, bplan)
         warm = list(head)
         warm[_N_STEPS_ARG] = 0  # same types, no steps: compile or load the cache outside the timing
         _kernel.timed_call(name, fn, *warm, *fam, *tail)
@@ -523,6 +541,8 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
         sim_s, sim_c = sim_s + _time.perf_counter() - t1, sim_c + _time.thread_time() - c1
         if fused and not isinstance(sl, slice):
             M[idx] = Mg
+        if BM.shape[0] and not isinstance(sl, slice):
+            BM[idx] = BMg
         if progress is not None:
             progress((gi + 1) / len(groups))
     if fused:
@@ -537,4 +557,5 @@ def _run_kernel(lanes: list[Lane], scenario: Scenario, timing: Timing, seed: int
     S = slice(0, stored.size)
     return LaneResults(lanes, timing, plan, metrics, Y[S].T if stored.size else None,
                        YT[S].T if (want_yt and traces is True) else None, U[S].T if stored.size else None, None,
-                       sim_s, sim_c, stored=None if traces is True else stored)
+                       sim_s, sim_c, stored=None if traces is True else stored,
+                       bench={k: BM[:, i].copy() for i, k in enumerate(bnames)})

@@ -42,6 +42,7 @@ from claddaemon.study.kernel_support import _cache_dir_fallback, compile_report,
 
 prepare_cache()  # (a per-user cache directory if needed; stale cached kernels dropped: kernel_support)
 from claddaemon.study.kernel_metrics import LB, _bits, _block_metrics, _float, _metrics_scratch  # noqa: E402,F401
+from claddaemon.study.kernel_bench import bench_scratch, block_bench  # noqa: E402
 
 try:
     from numba import njit
@@ -182,16 +183,18 @@ def _sample(nb, df, X, P, unit, z_noise, pb, j, W, yt, ym):
 @njit(cache=True, nogil=True, error_model="numpy")
 def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jstep, jfac,
                ysp, induction, first_closed, spt, sps, n_steps,
-               umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue):
+               umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue, BM, bplan):
     """PID lanes.  pat (n,) patient row of Ad (p,4,4), Bd (p,4), x50, gam, e0, emax, z_noise (p, samples);
     nscale (n,) noise sd; dfac (samples,) output disturbance; jstep/jfac state jumps (sorted);
     ysp, induction (ticks,); gains (n,); decay = exp(-T_u/T_f).  Outputs: lane ln's y, u (and the true
     y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) if rowmap[ln] >= 0 (-1: not kept); its metrics (_block_metrics, on YT if mtrue else Y; window ticks kw0.., centred hours
-    thc) in M[ln] when M has rows."""
+    thc) in M[ln] when M has rows; its benchmark metrics (kernel_bench.block_bench, bplan: bench_plan) in BM[ln] when
+    BM has rows."""
     n = pat.shape[0]
     T = ysp.shape[0]
     m = T - kw0
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
+    bs = bench_scratch(bplan, T, M.shape[0] > 0)  # the benchmark metrics' (BM: kernel_bench.block_bench)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -264,12 +267,13 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                 X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
                 X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
                 X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
-        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms)
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms, BM, bplan, bs)
 
 
 @njit(cache=True, inline="always")
-def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms):
-    """A block's traces into the lanes' rows of Y, U, YT, and its lanes' metrics into M (_block_metrics)."""
+def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms, BM, bplan, bs):
+    """A block's traces into the lanes' rows of Y, U, YT, its lanes' benchmark metrics into BM (block_bench) and
+    their session metrics into M (_block_metrics)."""
     T = YB.shape[0]
     if n_steps == 0:
         return
@@ -282,6 +286,8 @@ def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue
             if want_yt and YT.shape[0] > 0:
                 for k in range(T):
                     YT[r, k] = YTB[k, b]
+    if BM.shape[0] > 0:
+        block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
     if M.shape[0] > 0:
         _block_metrics(YTB if mtrue else YB, UB, nb, b0, ysp, kw0, thc, M, ms)
 
@@ -324,7 +330,7 @@ def _lqg_block_start(b0, nb, pat, Ad, Bd, x50, gam, e0, emax, nscale, umax, uind
 def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jstep, jfac,
                ysp, induction, first_closed, spt, sps, n_steps,
                umax, uind, Kc, KI, L, FF, CX, spi, Fm, Gm, c4, Tu, aw, kf_in, feedthrough,
-               Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue):
+               Y, U, YT, want_yt, rowmap, M, kw0, thc, mtrue, BM, bplan):
     """LQG/ILQG lanes (KI = 0 for LQG).  Kc, L (n, 4); FF (setpoints, n) = u_sp + K_C x_sp and
     CX (setpoints,) = C x_sp per distinct set point, spi (ticks,) its index; Fm (4,4), Gm (4,)
     the nominal model's ZOH over T_u; kf_in 0 applied, 1 applied-integral, 2 lqg."""
@@ -333,6 +339,7 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     m = T - kw0
     nsp = FF.shape[0]
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
+    bs = bench_scratch(bplan, T, M.shape[0] > 0)  # the benchmark metrics' (BM: kernel_bench.block_bench)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -385,7 +392,7 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
                 X[1, b] = A[4, b] * x0 + A[5, b] * x1 + A[6, b] * x2 + A[7, b] * x3 + A[17, b] * ub
                 X[2, b] = A[8, b] * x0 + A[9, b] * x1 + A[10, b] * x2 + A[11, b] * x3 + A[18, b] * ub
                 X[3, b] = A[12, b] * x0 + A[13, b] * x1 + A[14, b] * x2 + A[15, b] * x3 + A[19, b] * ub
-        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms)
+        _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue, ysp, kw0, thc, ms, BM, bplan, bs)
 
 
 

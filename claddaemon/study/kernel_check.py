@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, _pick, njit
+from claddaemon.study.kernel_bench import bench_scratch, block_bench
 
 
 @njit(nogil=True)
@@ -41,3 +42,22 @@ def fused_metrics(Y, U, ysp, k0, thc):
                 UB[k, b] = U[k, b0 + b]
         _block_metrics(YB, UB, nb, b0, ysp, k0, thc, M, ms)
     return M
+
+
+@njit(nogil=True)
+def bench_metrics(Y, U, plan):
+    """The kernels' fused benchmark metrics (kernel_bench.block_bench) of ticks-first traces Y, U (ticks, n) and a
+    kernel_bench.bench_plan, in blocks of LB lanes as the loops run them: (n, columns) (tests and benchmarks)."""
+    T, n = Y.shape
+    BM = np.empty((n, 13 + 4 * plan[1][3]))
+    bs = bench_scratch(plan, T, False)
+    YB = np.empty((T, LB))
+    UB = np.empty((T, LB))
+    for b0 in range(0, n, LB):
+        nb = min(LB, n - b0)
+        for k in range(T):
+            for b in range(nb):
+                YB[k, b] = Y[k, b0 + b]
+                UB[k, b] = U[k, b0 + b]
+        block_bench(YB, YB, UB, nb, b0, BM, plan, bs)
+    return BM

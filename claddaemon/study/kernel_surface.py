@@ -20,8 +20,9 @@ step, in the same order:
   steady-state Kalman filter), with the same family arguments (control.kinds.StudyKernel).
 
 Lanes run in blocks of LB side by side (inner loop over the block's lanes), as in study/kernel.py;
-each lane's arithmetic does not depend on its block.  No fused session metrics: the study computes
-them from the traces (engine._run_surface).  tests/test_kernel_surface.py holds each loop equal to
+each lane's arithmetic does not depend on its block.  The benchmark's metrics are fused (kernel_bench,
+from the block buffers); the session metrics are not: the study computes them from the traces
+(engine._run_surface).  tests/test_kernel_surface.py holds each loop equal to
 the numpy engine (1e-9).
 """
 
@@ -30,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from .kernel import LB, njit
+from .kernel_bench import bench_scratch, block_bench
 from .kernel_laws import apply_jumps, engage, lqg_tick, pid_tick
 
 
@@ -229,15 +231,17 @@ _buffers_jit = njit(cache=True)(_buffers)
 @njit(cache=True, nogil=True)
 def pid_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB2, dm, delayed, remi_mode, ratio, rr, wgt, z_noise, nscale,
                        dfac, prof, dly, win, jstep, jfac, ysp, induction, first_closed, spt, sps, n_steps,
-                       umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt, rowmap):
+                       umax, uind, Kp, Ki, kdtf, uo, decay, Tu, aw, Y, U, YT, want_yt, rowmap, BM, bplan):
     """PID lanes (study/kernel.pid_kernel's controller) on the surface plant; outputs y, u (and the true
-    y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) when rowmap[ln] >= 0."""
+    y if want_yt) in row rowmap[ln] of Y, U, YT (rows, ticks) when rowmap[ln] >= 0, and lane ln's benchmark
+    metrics in BM[ln] when BM has rows (kernel_bench.block_bench, bplan its bench_plan)."""
     n = pat.shape[0]
     nr = ADr.shape[1]
     T = ysp.shape[0]
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
+    bs = bench_scratch(bplan, T, False)
     ym = np.zeros(LB)
     yt = np.zeros(LB)
     u = np.zeros(LB)
@@ -277,20 +281,24 @@ def pid_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
             _advance(nb, step, u, XP, XR, AP, AR, PB, remi_mode, ratio, rr, tmp)
         if n_steps > 0:
             _block_traces(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT)
+            if BM.shape[0] > 0:
+                block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
 
 
 @njit(cache=True, nogil=True)
 def lqg_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB2, dm, delayed, remi_mode, ratio, rr, wgt, z_noise, nscale,
                        dfac, prof, dly, win, jstep, jfac, ysp, induction, first_closed, spt, sps, n_steps,
                        umax, uind, Kc, KI, L, FF, CX, spi, Fm, Gm, c4, Tu, aw, kf_in, feedthrough,
-                       Y, U, YT, want_yt, rowmap):
-    """LQG/ILQG lanes (study/kernel.lqg_kernel's controller, a 4-state nominal model) on the surface plant."""
+                       Y, U, YT, want_yt, rowmap, BM, bplan):
+    """LQG/ILQG lanes (study/kernel.lqg_kernel's controller, a 4-state nominal model) on the surface plant
+    (outputs as pid_surface_kernel's)."""
     n = pat.shape[0]
     nr = ADr.shape[1]
     T = ysp.shape[0]
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
+    bs = bench_scratch(bplan, T, False)
     H = np.zeros((4, LB))
     ym = np.zeros(LB)
     yt = np.zeros(LB)
@@ -335,6 +343,8 @@ def lqg_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
             _advance(nb, step, u, XP, XR, AP, AR, PB, remi_mode, ratio, rr, tmp)
         if n_steps > 0:
             _block_traces(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT)
+            if BM.shape[0] > 0:
+                block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
 
 
 #: the surface loops by the name of the paper loop whose controller (and family arguments) they share

@@ -18,6 +18,7 @@ from ..model.pd import PDModel
 from ..monitor import monitor_model, shaped_noise
 from . import kernel as _kernel
 from . import kernel_surface as _ks
+from .kernel_bench import no_bench
 
 
 LOOP_NAMES = frozenset(_ks.LOOPS)
@@ -76,8 +77,9 @@ def _delay_arrays(models, dt: float):
             c(np.stack([x[1] for x in pb])), mm, True)
 
 
-def simulate(plan, pats, pat, z, nscale, u_max, u_ind, groups, designs, stored, want_yt, progress=None):
+def simulate(plan, pats, pat, z, nscale, u_max, u_ind, groups, designs, stored, want_yt, progress=None, bench=None):
     """Run every controller family's lanes; returns Y, U, YT (rows of `stored` lanes, ticks), wall and CPU s.
+    bench: (BM (n, columns), kernel_bench.bench_plan): the lanes' benchmark metrics into BM (None: none).
 
     pat (n,) each lane's row of pats; z (patients, samples) standard-normal draws (engine.patient_noise);
     nscale (n,) the white noise's sd; u_max, u_ind (n,) mg/min; groups: control.design.build_controllers."""
@@ -111,6 +113,7 @@ def simulate(plan, pats, pat, z, nscale, u_max, u_ind, groups, designs, stored, 
     Y, U = np.empty((stored.size, T)), np.empty((stored.size, T))
     YT = np.empty((stored.size if want_yt else 0, T))
     setting = KernelSetting(tm.Tu, ysp)
+    BM, bplan = bench if bench is not None else no_bench(T)
     sim_s = sim_c = 0.0
     for gi, (ctrl, sl) in enumerate(groups):
         idx = np.arange(n)[sl]
@@ -125,13 +128,16 @@ def simulate(plan, pats, pat, z, nscale, u_max, u_ind, groups, designs, stored, 
         head = [pat[idx], ADp, BDp, ADr, BDr, eff, eff, SP, *delay, remi_mode, ratio, rr, wgt, z, nscale[idx], dfac, prof,
                 dly, win, jstep, jfac, ysp, induction, plan.first_closed, plan.steps_per_tick, plan.steps_per_sample,
                 plan.n_steps, ctrl.u_max, u_ind[idx]]
-        tail = (Y, U, YT, want_yt, rowmap[idx])
+        BMg = BM[sl] if isinstance(sl, slice) or not BM.shape[0] else np.empty((idx.size, BM.shape[1]))
+        tail = (Y, U, YT, want_yt, rowmap[idx], BMg, bplan)
         warm = list(head)
         warm[_ks.N_STEPS_ARG] = 0  # same types, no steps: compile or load the cache outside the timing
         _kernel.timed_call(f"{kern.loop}_surface_kernel", fn, *warm, *fam, *tail)
         t1, c1 = time.perf_counter(), time.thread_time()
         fn(*head, *fam, *tail)
         sim_s, sim_c = sim_s + time.perf_counter() - t1, sim_c + time.thread_time() - c1
+        if BM.shape[0] and not isinstance(sl, slice):
+            BM[idx] = BMg
         if progress is not None:
             progress((gi + 1) / len(groups))
     return Y, U, YT, sim_s, sim_c

@@ -1,0 +1,237 @@
+"""The CLAD benchmark's metrics (metrics.benchmark_metrics, issue #22) fused into the compiled lane loops
+(issue #27): each loop (study/kernel.py, study/kernel_surface.py) calls block_bench on a block's buffers
+(ticks, LB) before they are discarded, so no lane's trace is kept for them.
+
+The same definitions as metrics.py, which stays the reference (the numpy engine, the daemon):
+
+* the induction metrics over the ticks t < induction_end_min (a prefix 0..ki-1): TT, the nadir, US,
+  ST10, ST20 (first hit, extreme, last tick outside the band);
+* the band metrics over ticks ki..: MDPE, MDAPE, wobble, divergence by the kernels' fused metrics
+  (kernel_metrics._block_metrics, called through its signature with window start ki), time in band
+  (|y - y_sp| <= 0.2 y_sp + 1e-12 |y_sp|) and GS;
+* the overdose metrics over the closed loop (ticks kc..), and each stimulus window's TTp/NADIRp/TTn/NADIRn.
+
+Every threshold is computed once per plan by bench_plan with metrics.py's own numpy expressions, and the
+kernel compares y with it, so that the counts, first times, extremes and medians are bitwise those of
+metrics.py.  Two are sums in a different order (tick order here; pairwise or einsum in numpy):
+divergence and dose_over_band_mg, within 1e-12 relative (tests/test_kernel_bench.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, njit
+
+#: block_bench's columns; then DIST_COLS per stimulus window, as f"d{i}_{name}" (metrics.benchmark_metrics's keys)
+BENCH_COLS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDPE", "MDAPE", "wobble", "divergence", "GS",
+              "time_in_band_pct", "time_over_band_pct", "dose_over_band_mg")
+DIST_COLS = ("TTp_min", "NADIRp", "TTn_min", "NADIRn")
+_NTH = 10  # rows of bench_plan's thresholds
+
+
+def bench_names(nd: int) -> tuple[str, ...]:
+    """The columns of block_bench's output for nd stimulus windows."""
+    return BENCH_COLS + tuple(f"d{i}_{k}" for i in range(nd) for k in DIST_COLS)
+
+
+def _first(mask: np.ndarray, default: int) -> int:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else default
+
+
+def _suffix(mask: np.ndarray, what: str) -> int:
+    """The first index of a mask that is a suffix of the ticks (ValueError if it is not one)."""
+    k = _first(mask, mask.size)
+    if mask[:k].any() or not mask[k:].all():
+        raise ValueError(f"the {what} window is not a suffix of the ticks")
+    return k
+
+
+def bench_plan(t, y_sp, induction_end_min: float, falling: bool, disturbances=(), closed_from_min: float = 0.0,
+               mtrue: bool = False) -> tuple:
+    """block_bench's plan argument for tick times t (ticks,) min and set point y_sp (ticks,) (metrics.benchmark_metrics'
+    arguments; mtrue: the metrics on the true marker, else the measured one): (TH (10, ticks) thresholds, IV int64
+    [ki, kc, falling, nd, mtrue], D (nd, 3) int64 ticks [on start, on end, off start], AB (nd, 2) the windows (min),
+    t, thc (the band window's centred hours), FV [US's reference, tick length in min])."""
+    t = np.ascontiguousarray(t, dtype=float)
+    T = t.size
+    sp = np.broadcast_to(np.asarray(y_sp, dtype=float), t.shape)
+    ki = _suffix(~(t < induction_end_min), "band")  # induction: ticks 0..ki-1
+    kc = _suffix(t >= closed_from_min, "closed-loop")
+    h10, h20 = 0.1 * sp, 0.2 * sp  # the expressions of metrics.induction_metrics, band_metrics, ...
+    s = 1.0 if falling else -1.0
+    TH = np.empty((_NTH, T))
+    TH[0] = sp + h10 if falling else sp - h10  # TT: y past the near edge
+    TH[1], TH[2], TH[3], TH[4] = sp - h10, sp + h10, sp - h20, sp + h20
+    TH[5] = sp
+    TH[6] = 0.2 * sp + 1e-12 * np.abs(sp)
+    TH[7] = sp * (0.8 if falling else 1.2)
+    TH[8] = sp * (1 + s * 0.1)
+    TH[9] = sp * (1 - s * 0.1)
+    us_ref = np.nan
+    if ki:
+        us_ref = float(np.min(sp[:ki] - h10[:ki]) if falling else np.max(sp[:ki] + h10[:ki]))
+    nd = len(disturbances)
+    D = np.zeros((nd, 3), dtype=np.int64)
+    AB = np.zeros((nd, 2))
+    for i, (a, b) in enumerate(disturbances):
+        on = (t >= a) & (t < b)
+        ia = _first(on, 0)
+        ib = ia + int(on.sum())
+        if not on[ia:ib].all():
+            raise ValueError("a stimulus window is not a run of ticks")
+        D[i] = ia, ib, _suffix(t >= b, "stimulus")
+        AB[i] = a, b
+    th = t[ki:] / 60.0
+    thc = th - th.mean() if T > ki else np.zeros(0)
+    IV = np.array([ki, kc, int(falling), nd, int(mtrue)], dtype=np.int64)
+    FV = np.array([us_ref, float(t[1] - t[0]) if T > 1 else 0.0])
+    return TH, IV, D, AB, t, np.ascontiguousarray(thc), FV
+
+
+def no_bench(T: int) -> tuple:
+    """(BM, plan) for a loop that computes no benchmark metrics: no rows, and a plan of the same types."""
+    return np.empty((0, len(BENCH_COLS))), bench_plan(np.arange(T, dtype=float), np.ones(T), 0.0, True)
+
+
+@njit(cache=True, nogil=True)
+def bench_scratch(plan, T, keep):
+    """block_bench's buffers for a loop of T ticks: (the band window's _metrics_scratch, its metrics (LB, 8), float and
+    int accumulators per lane, copies of a block's marker and rate (ticks, LB) if keep (the loop's own metrics follow))."""
+    TH, IV, D, AB, t, thc, FV = plan
+    m = T - IV[0]
+    c = T if keep else 0
+    return (_metrics_scratch(m if m > 0 else 0, thc), np.empty((LB, 8)), np.empty((8, LB)),
+            np.empty((4, LB), np.int64), np.empty((c, LB)), np.empty((c, LB)))
+
+
+@njit(cache=True, nogil=True)
+def _induction(Y, nb, b0, BM, plan, F, I):
+    """TT_min, BIS_NADIR, ST10_min, ST20_min, US (metrics.induction_metrics) over ticks 0..ki-1 into BM[ln, 0:5]."""
+    TH, IV, D, AB, t, thc, FV = plan
+    ki, falling = IV[0], IV[2] != 0
+    for b in range(nb):
+        I[0, b] = I[1, b] = I[2, b] = -1  # first tick past the near edge; last tick outside +-10 %, +-20 %
+        F[0, b] = np.inf if falling else -np.inf  # the extreme, NaN skipped (np.nanmin / nanmax)
+        F[1, b] = 0.0  # finite values seen
+    for k in range(ki):
+        thr, l10, h10, l20, h20, row = TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], Y[k]
+        if falling:
+            for b in range(nb):
+                y = row[b]
+                I[0, b] = k if (I[0, b] < 0) & (y < thr) else I[0, b]
+                F[0, b] = y if y < F[0, b] else F[0, b]
+        else:
+            for b in range(nb):
+                y = row[b]
+                I[0, b] = k if (I[0, b] < 0) & (y > thr) else I[0, b]
+                F[0, b] = y if y > F[0, b] else F[0, b]
+        for b in range(nb):
+            y = row[b]
+            F[1, b] += 1.0 if abs(y) < np.inf else 0.0
+            I[1, b] = I[1, b] if (y > l10) & (y < h10) else k
+            I[2, b] = I[2, b] if (y > l20) & (y < h20) else k
+    for b in range(nb):
+        ln = b0 + b
+        BM[ln, 0] = t[I[0, b]] if I[0, b] >= 0 else np.nan
+        nadir = F[0, b] if F[1, b] > 0.0 else np.nan
+        BM[ln, 1] = nadir
+        k10, k20 = I[1, b] + 1, I[2, b] + 1
+        BM[ln, 2] = t[k10] if k10 < ki else np.nan
+        BM[ln, 3] = t[k20] if k20 < ki else np.nan
+        v = FV[0] - nadir if falling else nadir - FV[0]
+        BM[ln, 4] = 0.0 if v <= 0.0 else v  # np.maximum(0, v): NaN stays NaN
+
+
+@njit(cache=True, nogil=True)
+def _counts(Y, UB, nb, b0, BM, plan, F, I):
+    """time_in_band_pct (ticks ki..) and the overdose metrics (ticks kc..) into BM[ln, 10:13]."""
+    TH, IV, D, AB, t, thc, FV = plan
+    ki, kc, falling = IV[0], IV[1], IV[2] != 0
+    T = Y.shape[0]
+    for b in range(nb):
+        F[2, b] = F[3, b] = F[4, b] = 0.0  # in band, past the far edge, the dose given then (mg/min x ticks)
+    for k in range(ki, T):
+        sp, bw, row = TH[5, k], TH[6, k], Y[k]
+        for b in range(nb):
+            F[2, b] += 1.0 if abs(row[b] - sp) <= bw else 0.0
+    for k in range(kc, T):
+        edge, row, ur = TH[7, k], Y[k], UB[k]
+        for b in range(nb):
+            deep = (row[b] < edge) if falling else (row[b] > edge)
+            F[3, b] += 1.0 if deep else 0.0
+            F[4, b] += ur[b] if deep else 0.0
+    m, nw = T - ki, T - kc
+    for b in range(nb):
+        ln = b0 + b
+        BM[ln, 10] = 100.0 * (F[2, b] / m) if m > 0 else np.nan
+        BM[ln, 11] = 100.0 * F[3, b] / nw if nw > 0 else np.nan
+        BM[ln, 12] = F[4, b] * FV[1]
+
+
+@njit(cache=True, nogil=True)
+def _stimuli(Y, nb, b0, BM, plan, F, I):
+    """Each stimulus window's TTp_min, NADIRp, TTn_min, NADIRn (metrics.disturbance_metrics) into BM[ln, 13 + 4 i:]."""
+    TH, IV, D, AB, t, thc, FV = plan
+    falling, nd = IV[2] != 0, IV[3]
+    T = Y.shape[0]
+    for i in range(nd):
+        c = 13 + 4 * i  # (len(BENCH_COLS))
+        for part in range(2):  # the window [a, b), then the ticks from b on
+            k0, k1 = (D[i, 0], D[i, 1]) if part == 0 else (D[i, 2], T)
+            pk = (part == 0) == falling  # the extreme is the minimum and the hit is y below the threshold
+            for b in range(nb):
+                I[0, b] = -1
+                F[0, b] = np.inf if pk else -np.inf
+            for k in range(k0, k1):
+                thr, row = TH[8 + part, k], Y[k]
+                if pk:
+                    for b in range(nb):
+                        y = row[b]
+                        I[0, b] = k if (I[0, b] < 0) & (y < thr) else I[0, b]
+                        F[0, b] = y if (y < F[0, b]) | (y != y) else F[0, b]  # np.min: NaN wins
+                else:
+                    for b in range(nb):
+                        y = row[b]
+                        I[0, b] = k if (I[0, b] < 0) & (y > thr) else I[0, b]
+                        F[0, b] = y if (y > F[0, b]) | (y != y) else F[0, b]
+            for b in range(nb):
+                ln = b0 + b
+                BM[ln, c + 2 * part] = t[I[0, b]] - AB[i, part] if I[0, b] >= 0 else np.nan
+                BM[ln, c + 2 * part + 1] = F[0, b] if k1 > k0 else np.nan
+
+
+
+@njit(cache=True, nogil=True)
+def block_bench(YB, YTB, UB, nb, b0, BM, plan, bs):
+    """metrics.benchmark_metrics of the block's lanes b0..b0+nb into BM[ln] (bench_names order): YB, YTB, UB (ticks, LB)
+    the measured and the true marker and the rate (the marker IV[4] picks and UB are overwritten unless bs holds
+    copies for the loop's own metrics); plan: bench_plan; bs: bench_scratch."""
+    TH, IV, D, AB, t, thc, FV = plan
+    ms, Mt, F, I, YC, UC = bs
+    Y = YTB if IV[4] != 0 else YB
+    T = Y.shape[0]
+    ki = IV[0]
+    if ki > 0:
+        _induction(Y, nb, b0, BM, plan, F, I)
+    else:
+        for b in range(nb):
+            BM[b0 + b, 0:5] = np.nan
+    _counts(Y, UB, nb, b0, BM, plan, F, I)
+    _stimuli(Y, nb, b0, BM, plan, F, I)
+    if T - ki > 0:
+        Yv, Uv = Y, UB
+        if YC.shape[0] > 0:  # the loop's own metrics read the buffers after this
+            YC[:, :] = Y
+            UC[:, :] = UB
+            Yv, Uv = YC, UC
+        _block_metrics(Yv, Uv, nb, 0, TH[5], ki, thc, Mt, ms)
+    for b in range(nb):
+        ln = b0 + b
+        if T - ki > 0:
+            BM[ln, 5], BM[ln, 6], BM[ln, 7], BM[ln, 8] = Mt[b, 3], Mt[b, 4], Mt[b, 5], Mt[b, 6]
+        else:
+            BM[ln, 5] = BM[ln, 6] = BM[ln, 7] = BM[ln, 8] = np.nan
+        tib = BM[ln, 10]
+        BM[ln, 9] = (BM[ln, 6] + BM[ln, 7]) / tib if tib > 0.0 else (np.nan if tib != tib else np.inf)
