@@ -2,6 +2,10 @@
 (study/kernel.py's _block_out calls _block_metrics): LB lanes side by side, in the block's own buffers (PE over the
 marker, collected values over u).  The medians come from histograms of the float64 bits per lane (PE's also gives
 |PE|'s), a pass collecting the values in the median's bins and a selection among those few: exact (numpy's median).
+The per-row work of each pass (PE and the sums, the bins, the key checks) is one vector of the LB lanes, written as
+LLVM IR (_pe_row, _hist_row, _row_mask, _dev_row): numba's own loops over a row vectorised poorly or, with a
+constant trip count, along the ticks with a gather per value.  The same IEEE operations per lane as the scalar code
+(no fast-math, no FMA contraction): tests/test_kernel_rows.py checks them bit for bit against it.
 
 The cached functions here are inlined into kernel.py's cached kernels; numba keys a cached kernel on its own file
 only, so this file is one of kernel_support.KERNEL_MODULES (a change here drops the kernels' cache).
@@ -18,6 +22,10 @@ import numpy as np
 from claddaemon.study.kernel_support import prepare_cache
 
 prepare_cache()  # (a per-user cache directory if needed; stale cached kernels dropped: kernel_support)
+LB = 16  # lanes per block (measured: 8 and 16 fastest, 32 and 64 slower: the block state leaves L1)
+_SIGN = 0x8000000000000000
+_MAG = 0x7FFFFFFFFFFFFFFF
+
 try:
     import numba
     from llvmlite import ir
@@ -49,6 +57,125 @@ try:
 
         return types.float64(types.int64), codegen
 
+    def _vec(builder, arr, off, vt):
+        """The LB elements of array struct arr from element off, as one vector load (<LB x ...>)."""
+        return builder.load(builder.bitcast(builder.gep(arr.data, [off]), vt.as_pointer()), align=8)
+
+    def _splat(t, v):
+        return ir.Constant(ir.VectorType(t, LB), [ir.Constant(t, v)] * LB)
+
+    def _arrays(context, builder, sig, args):
+        """The array structs of an intrinsic's array arguments (None for the others)."""
+        return [context.make_array(t)(context, builder, v) if isinstance(t, types.Array) else None
+                for t, v in zip(sig.args, args)]
+
+    def _c_arrays(*specs):
+        """True if each (type, dtype, ndim) is a C-contiguous array of that dtype and ndim (the row ops read LB
+        elements from a row's start: they take no other layout)."""
+        return all(isinstance(t, types.Array) and t.layout == "C" and t.dtype == d and t.ndim == n for t, d, n in specs)
+
+    def _mask(builder, c):
+        """A <LB x i1> as the bits 0..LB-1 of an int64."""
+        return builder.zext(builder.bitcast(c, ir.IntType(LB)), ir.IntType(64))
+
+    @intrinsic
+    def _row_mask(typingctx, W, j, r0, r1, r2, r3):
+        """Row j of W (ticks, LB) uint64, as one vector of LB lanes: bit b if _order_key(W[j, b]) - r0[b] <= r1[b],
+        bit LB + b if (W[j, b] & _MAG) - r2[b] <= r3[b] (r0..r3 (LB,) uint64; the checks of _collect)."""
+        def codegen(context, builder, sig, args):
+            i64, vt = ir.IntType(64), ir.VectorType(ir.IntType(64), LB)
+            a = _arrays(context, builder, sig, args)
+            w = _vec(builder, a[0], builder.mul(args[1], ir.Constant(i64, LB)), vt)
+            r = [_vec(builder, x, ir.Constant(i64, 0), vt) for x in a[2:]]
+            key = builder.xor(w, builder.or_(builder.ashr(w, _splat(i64, 63)), _splat(i64, -_SIGN)))
+            x = builder.icmp_unsigned("<=", builder.sub(key, r[0]), r[1])
+            ax = builder.icmp_unsigned("<=", builder.sub(builder.and_(w, _splat(i64, _MAG)), r[2]), r[3])
+            return builder.or_(_mask(builder, x), builder.shl(_mask(builder, ax), ir.Constant(i64, LB)))
+
+        if not _c_arrays((W, types.uint64, 2), *((r, types.uint64, 1) for r in (r0, r1, r2, r3))):
+            return None
+        return types.int64(W, j, r0, r1, r2, r3), codegen
+
+    @intrinsic
+    def _dev_row(typingctx, V, j, c, r0, r1, cnt):
+        """Row j of V (ticks, LB) float64 as one vector: d = |V[j, b] - c[b]|'s bits; cnt[b] += d < r0[b]; returns
+        bit b if d - r0[b] <= r1[b] (c (LB,) float64, r0, r1 (LB,) uint64, cnt (LB,) int64: _collect_dev's checks)."""
+        def codegen(context, builder, sig, args):
+            i64, vt, vd = ir.IntType(64), ir.VectorType(ir.IntType(64), LB), ir.VectorType(ir.DoubleType(), LB)
+            a = _arrays(context, builder, sig, args)
+            v = _vec(builder, a[0], builder.mul(args[1], ir.Constant(i64, LB)), vd)
+            z = ir.Constant(i64, 0)
+            d = builder.and_(builder.bitcast(builder.fsub(v, _vec(builder, a[2], z, vd)), vt), _splat(i64, _MAG))
+            r0v, r1v = _vec(builder, a[3], z, vt), _vec(builder, a[4], z, vt)
+            cp = builder.bitcast(builder.gep(a[5].data, [z]), vt.as_pointer())
+            below = builder.zext(builder.icmp_unsigned("<", d, r0v), vt)
+            builder.store(builder.add(builder.load(cp, align=8), below), cp, align=8)
+            return _mask(builder, builder.icmp_unsigned("<=", builder.sub(d, r0v), r1v))
+
+        if not _c_arrays((V, types.float64, 2), (c, types.float64, 1), (r0, types.uint64, 1), (r1, types.uint64, 1),
+                         (cnt, types.int64, 1)):
+            return None
+        return types.int64(V, j, c, r0, r1, cnt), codegen
+
+    @intrinsic
+    def _pe_row(typingctx, V, j, ys, tj, S):
+        """Row j of V (ticks, LB) float64 as one vector: PE = (V[j] - ys) * 100 / ys written over it, and into S (6, LB)
+        float64: S[0] += |PE|, S[1] += |PE| tj, S[2] += |PE| <= 10, S[4] += PE is NaN (_block_sums' sums, per lane)."""
+        def codegen(context, builder, sig, args):
+            i64, f64 = ir.IntType(64), ir.DoubleType()
+            vd, vt = ir.VectorType(f64, LB), ir.VectorType(i64, LB)
+            a = _arrays(context, builder, sig, args)
+            pv = builder.bitcast(builder.gep(a[0].data, [builder.mul(args[1], ir.Constant(i64, LB))]), vd.as_pointer())
+            ysv = builder.insert_element(ir.Constant(vd, ir.Undefined), args[2], ir.Constant(ir.IntType(32), 0))
+            ysv = builder.shuffle_vector(ysv, ir.Constant(vd, ir.Undefined), ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
+            tjv = builder.insert_element(ir.Constant(vd, ir.Undefined), args[3], ir.Constant(ir.IntType(32), 0))
+            tjv = builder.shuffle_vector(tjv, ir.Constant(vd, ir.Undefined), ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
+            pe = builder.fdiv(builder.fmul(builder.fsub(builder.load(pv, align=8), ysv), _splat(f64, 100.0)), ysv)
+            builder.store(pe, pv, align=8)
+            ab = builder.bitcast(builder.and_(builder.bitcast(pe, vt), _splat(i64, _MAG)), vd)
+            one, zero = _splat(f64, 1.0), _splat(f64, 0.0)
+            terms = (ab, builder.fmul(ab, tjv), builder.select(builder.fcmp_ordered("<=", ab, _splat(f64, 10.0)), one, zero),
+                     None, builder.select(builder.fcmp_unordered("uno", pe, pe), one, zero))
+            for r, t in enumerate(terms):
+                if t is not None:
+                    sp = builder.bitcast(builder.gep(a[4].data, [ir.Constant(i64, r * LB)]), vd.as_pointer())
+                    builder.store(builder.fadd(builder.load(sp, align=8), t), sp, align=8)
+            return context.get_dummy_value()
+
+        if not _c_arrays((V, types.float64, 2), (S, types.float64, 2)):
+            return None
+        return types.none(V, j, ys, tj, S), codegen
+
+    @intrinsic
+    def _hist_row(typingctx, W, j, H):
+        """Row j of W (ticks, LB) uint64 into the histograms H (LB, 2 _NQ) int32: H[b, _signed_bin(W[j, b], _QLO)] += 1,
+        the bins as one vector, the LB increments scalar."""
+        def codegen(context, builder, sig, args):
+            i64, vt = ir.IntType(64), ir.VectorType(ir.IntType(64), LB)
+            a = _arrays(context, builder, sig, args)
+            w = _vec(builder, a[0], builder.mul(args[1], ir.Constant(i64, LB)), vt)
+            q = builder.sub(builder.lshr(builder.and_(w, _splat(i64, _MAG)), _splat(i64, 52 - _MB)), _splat(i64, _QLO))
+            q = builder.select(builder.icmp_signed(">", q, _splat(i64, 0)), q, _splat(i64, 0))
+            q = builder.select(builder.icmp_signed("<", q, _splat(i64, _NQ - 1)), q, _splat(i64, _NQ - 1))
+            q = builder.xor(q, builder.sub(_splat(i64, 0), builder.lshr(w, _splat(i64, 63))))
+            idx = builder.add(q, ir.Constant(vt, [ir.Constant(i64, _NQ + 2 * _NQ * b) for b in range(LB)]))
+            for b in range(LB):
+                hp = builder.gep(a[2].data, [builder.extract_element(idx, ir.Constant(ir.IntType(32), b))])
+                builder.store(builder.add(builder.load(hp), ir.Constant(ir.IntType(32), 1)), hp)
+            return context.get_dummy_value()
+
+        if not _c_arrays((W, types.uint64, 2), (H, types.int32, 2)):
+            return None
+        return types.none(W, j, H), codegen
+
+    @intrinsic
+    def _ctz(typingctx, m):
+        """The index of m's lowest set bit (m an int64, not 0)."""
+        def codegen(context, builder, sig, args):
+            return builder.cttz(args[0], ir.Constant(ir.IntType(1), 1))
+
+        return types.int64(types.int64), codegen
+
 except ImportError:  # pragma: no cover - exercised only without numba
 
     def njit(*a, **k):
@@ -61,10 +188,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
         return struct.unpack("<d", struct.pack("<q", ((i + 2 ** 63) % 2 ** 64) - 2 ** 63))[0]
 
 
-LB = 16  # lanes per block (measured: 8 and 16 fastest, 32 and 64 slower: the block state leaves L1)
-
 _RADIX = 4096  # buckets per radix-select pass (12 bits: the first pass is the sign and the exponent)
-_SIGN = 0x8000000000000000
 
 
 @njit(cache=True, nogil=True)
@@ -160,7 +284,6 @@ def _kth2(a, k, rs, hist):
 _MB = 5  # mantissa bits per bin: 32 bins per binade (each bin 1/64-1/32 of the values it holds)
 _NB = 20  # binades, the same for every lane (no pass for its largest |x|): |x| in [2^-10, 2^10) (PE in %)
 _NQ = _NB << _MB  # bins of |x|; x has 2 _NQ; smaller |x| share the two bins next to zero, larger the end bins
-_MAG = 0x7FFFFFFFFFFFFFFF
 _SORT_MAX = 96  # a collected bucket up to this size is selected (_select); a larger one radix-selected (_kth_prev)
 
 
@@ -258,35 +381,33 @@ def _metrics_scratch(m, thc):
 @njit(cache=True, nogil=True)
 def _block_sums(YB, UB, nb, ysp, k0, thc, S):
     """PE (%) of the block's window over YB's rows k0.. (in place), and per lane into S: sum |PE|, sum |PE| thc,
-    ticks with |PE| <= 10 %, sum u over the session, NaN seen (> 0).  Each lane's sums in tick order."""
+    ticks with |PE| <= 10 %, sum u over the session, NaN seen (> 0).  Each lane's sums in tick order (_pe_row: a row
+    of all LB lanes at once; the lanes past nb are scratch)."""
     T = YB.shape[0]
     S[:, :] = 0.0
     for k in range(T):
         for b in range(nb):
             S[3, b] += UB[k, b]
-    sa, sat, band, nan = S[0], S[1], S[2], S[4]
     for j in range(T - k0):
-        ys, tj, v = ysp[k0 + j], thc[j], YB[k0 + j]
-        for b in range(nb):
-            p = (v[b] - ys) * 100.0 / ys
-            v[b] = p
-            a = abs(p)
-            sa[b] += a
-            sat[b] += a * tj
-            band[b] += 1.0 if a <= 10.0 else 0.0
-            nan[b] += 0.0 if p == p else 1.0  # pe is NaN where y is; then so are |pe| and |pe - mdpe|
+        _pe_row(YB, k0 + j, ysp[k0 + j], thc[j], S)
 
 
 @njit(cache=True, nogil=True)
 def _collect(V, W, k0, nb, R, C, B, T, x, ape):
-    """Into lane b's part of B the values keyed in R (C counts): x (R[0:2]) from b T up, |x| (ape: R[2:4]) from (b+1) T down."""
+    """Into lane b's part of B the values keyed in R (C counts): x (R[0:2]) from b T up, |x| (ape: R[2:4]) from (b+1) T down.
+    Each row's checks are one vector (_row_mask); only its few set bits are visited."""
+    keep = ((1 << nb) - 1) * ((1 if x else 0) | ((1 << LB) if ape else 0))
+    r0, r1, r2, r3 = R[0], R[1], R[2], R[3]
     for j in range(k0, V.shape[0]):
-        for b in range(nb):
-            bt = W[j, b]
-            if x and _order_key(bt) - R[0, b] <= R[1, b]:  # few are: a branch, well predicted
-                B[b * T + C[0, b]] = V[j, b]
-                C[0, b] += 1
-            if ape and (bt & np.uint64(_MAG)) - R[2, b] <= R[3, b]:
+        m = _row_mask(W, j, r0, r1, r2, r3) & keep
+        while m:
+            i = _ctz(m)
+            m &= m - 1
+            if i < LB:
+                B[i * T + C[0, i]] = V[j, i]
+                C[0, i] += 1
+            else:
+                b = i - LB
                 C[1, b] += 1
                 B[(b + 1) * T - C[1, b]] = abs(V[j, b])
 
@@ -352,18 +473,15 @@ def _dev_bracket(hs, c0, h, two):
 @njit(cache=True, nogil=True)
 def _collect_dev(V, k0, nb, c, R, C, B, T):
     """d = |x - c[b]| of lane b's values: how many have d's bits below R[0, b] into C[0, b], those keyed R[0, b] + 0..
-    R[1, b] into B from (b + 1) T down (C[1, b] counts)."""
+    R[1, b] into B from (b + 1) T down (C[1, b] counts).  Each row's checks are one vector (_dev_row)."""
+    keep, r0, r1, c0 = (1 << nb) - 1, R[0], R[1], C[0]
     for j in range(k0, V.shape[0]):
-        hit = 0  # lanes of the row with a value to collect (few rows have one)
-        for b in range(nb):
-            key = np.uint64(_bits(abs(V[j, b] - c[b])))
-            C[0, b] += key < R[0, b]
-            hit += key - R[0, b] <= R[1, b]
-        for b in range(nb if hit else 0):
-            d = abs(V[j, b] - c[b])
-            if np.uint64(_bits(d)) - R[0, b] <= R[1, b]:
-                C[1, b] += 1
-                B[(b + 1) * T - C[1, b]] = d
+        m = _dev_row(V, j, c, r0, r1, c0) & keep
+        while m:
+            b = _ctz(m)
+            m &= m - 1
+            C[1, b] += 1
+            B[(b + 1) * T - C[1, b]] = abs(V[j, b] - c[b])
 
 
 @njit(cache=True, nogil=True)
@@ -373,10 +491,8 @@ def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
     h, two, W = (T - k0) // 2, (T - k0) % 2 == 0, V.view(np.uint64)
     for b in range(nb):
         H[b, :] = 0
-    hf, w = H.reshape(H.size), np.uint64(H.shape[1])
     for j in range(k0, T):
-        for b in range(nb):
-            hf[np.uint64(b) * w + np.uint64(_signed_bin(W[j, b], _QLO))] += 1  # (unsigned: no wraparound code)
+        _hist_row(W, j, H)  # (all LB lanes: H has a row for each)
     one = True  # PE's and |PE|'s bins collected in one pass (their values fit in the lane's part of B)
     for b in range(nb):  # the bins of the two medians, as ranges of keys
         hs = H[b]
