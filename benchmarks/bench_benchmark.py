@@ -59,12 +59,13 @@ def main(argv=None) -> int:
     ap.add_argument("--engines", default="numba", help="comma-separated: numba, numpy (interleaved)")
     ap.add_argument("--metrics", default="fused,numpy", help="numba engine: comma-separated fused, numpy ('': off)")
     a = ap.parse_args(argv)
-    engines = a.engines.split(",")
+    engines = [e for e in a.engines.split(",") if e]  # ('': only the --metrics runs)
     pats, sc, tm, basis = setup(a.model, a.n)
     designs = [DEFAULT_DESIGNS[k] for k in ("pid", "lqg", "ilqg")]
-    if "numba" in engines:  # compile or load the kernels outside the timing
+    paths = [m for m in a.metrics.split(",") if m] if "numba" in engines or not engines else []
+    if "numba" in engines or paths:  # compile or load the kernels outside the timing
         run_benchmark(pats[:3], designs, sc, tm, basis=basis, keep=1, engine="numba")
-    paths = [m for m in a.metrics.split(",") if m] if "numba" in engines else []
+    runs: dict[str, list] = {}
     for r in range(a.repeat):
         sims = {}
         for eng in engines:
@@ -72,25 +73,43 @@ def main(argv=None) -> int:
         if len(sims) == 2:
             print(f"[{r}] numpy / numba simulation CPU: {sims['numpy'] / sims['numba']:.2f}x")
         if paths:
-            _shares(r, a, pats, designs, sc, tm, basis, paths)
+            _shares(r, a, pats, designs, sc, tm, basis, paths, runs)
+    if paths:
+        _summary(a, runs)
     return 0
 
 
-def _shares(r, a, pats, designs, sc, tm, basis, paths) -> None:
-    """The benchmark metrics' cost on the kernel, per path: run CPU less the run without them, over its simulation."""
-    base = None
+def _shares(r, a, pats, designs, sc, tm, basis, paths, runs) -> None:
+    """One round of the benchmark metrics' runs on the kernel (none, then each path), each's (run CPU, simulation
+    CPU) appended to runs[path]; printed with the round's share: run CPU less the run without them, over its
+    simulation."""
     for path in ["none", *paths]:
         load0 = os.getloadavg()[0]
         res = run_benchmark(pats, designs, sc, tm, basis=basis, keep=200, engine="numba",
                             bench_metrics={"fused": "auto"}.get(path, path))
+        runs.setdefault(path, []).append((res.cpu_seconds, res.sim_cpu_seconds))
         if path == "none":
-            base = res
             continue
-        cost = res.cpu_seconds - base.cpu_seconds
-        print(f"[{r}] {a.model} benchmark metrics {path}: {cost:.3f} s CPU = {100 * cost / base.sim_cpu_seconds:.0f} % "
-              f"of the simulation ({base.sim_cpu_seconds:.3f} s; run without metrics {base.cpu_seconds:.3f} s, with "
-              f"{res.cpu_seconds:.3f} s, its simulation {res.sim_cpu_seconds:.3f} s); load {load0:.1f} -> "
-              f"{os.getloadavg()[0]:.1f}", flush=True)
+        base, sim0 = runs["none"][-1]
+        cost = res.cpu_seconds - base
+        print(f"[{r}] {a.model} benchmark metrics {path}: {cost:.3f} s CPU = {100 * cost / sim0:.0f} % of the simulation "
+              f"({sim0:.3f} s; run without metrics {base:.3f} s, with {res.cpu_seconds:.3f} s, its simulation "
+              f"{res.sim_cpu_seconds:.3f} s); load {load0:.1f} -> {os.getloadavg()[0]:.1f}", flush=True)
+
+
+def _summary(a, runs) -> None:
+    """The shares from the minima over the rounds (the least disturbed run of each kind)."""
+    base = min(c for c, _ in runs["none"])
+    sim0 = min(s for _, s in runs["none"])
+    for path, v in runs.items():
+        if path == "none":
+            continue
+        cost = min(c for c, _ in v) - base
+        ksim = min(s for _, s in v)
+        print(f"{a.model}, min over {len(v)} rounds: benchmark metrics {path} {cost:.3f} s CPU = {100 * cost / sim0:.0f} % "
+              f"of the simulation ({sim0:.3f} s CPU)" + (f"; in the kernel's time alone {ksim - sim0:.3f} s = "
+                                                        f"{100 * (ksim - sim0) / sim0:.0f} %" if path == "fused" else ""),
+              flush=True)
 
 
 def _one(r, a, pats, designs, sc, tm, basis, eng, sims) -> None:

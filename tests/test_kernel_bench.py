@@ -87,15 +87,18 @@ def _both(model, n, sc=None, **kw):
     ref = run_benchmark(pats, designs, sc, tm, basis=basis, keep=2, engine="numba", bench_metrics="numpy", **kw)
     got = run_benchmark(pats, designs, sc, tm, basis=basis, keep=2, engine="numba", **kw)
     assert got.engine == ref.engine == "numba"
+    # fused, only the kept patients' traces leave the loops: the same traces
+    assert np.array_equal(got.Y, ref.Y) and np.array_equal(got.U, ref.U) and got.Y.shape[1] == min(n, 2)
     return got, ref, sc
 
 
 @pytest.mark.parametrize("study_metrics", [False, True])
 def test_the_paper_kernels_fused_benchmark_metrics_equal_the_numpy_path(study_metrics):
-    """Paper model (pid_kernel, lqg_kernel), an open-loop induction of 2 min (overdose window from 2 min); with the
-    loops' own session metrics too (their buffers copied before the band medians overwrite them)."""
+    """Paper model (pid_kernel, lqg_kernel), an open-loop induction of 2 min (overdose window from 2 min), in chunks
+    of 3 patients (the later ones keep no trace); with the loops' own session metrics too (their buffers copied
+    before the band medians overwrite them)."""
     pats, sc, tm, basis = setup("paper", 1)
-    got, ref, _ = _both("paper", 20, sc.replace(induction_min=2.0), study_metrics=study_metrics)
+    got, ref, _ = _both("paper", 20, sc.replace(induction_min=2.0), study_metrics=study_metrics, chunk_lanes=9)
     assert_same(got.metrics, ref.metrics, "paper")
     assert np.isfinite(got.metrics["MDAPE"]).all() and np.isfinite(got.metrics["TT_min"]).any()
     if study_metrics:

@@ -124,28 +124,35 @@ def run_benchmark(patients: list[Patient], designs: list[ControllerDesign], scen
                       or any(not d.spec.kernel for d in designs)
                       else default_engine())
     fused = bench_metrics == "auto" and used == "numba"
+    lean = used == "numba" and bench_metrics != "numpy" and not study_metrics  # no metrics from the traces
     spec = (induction_end_min, falling, windows, scenario.induction_min)  # benchmark_metrics' windows
     for s in range(0, P, per):
         chunk = patients[s:s + per]
+        n = len(chunk)
         lanes = [Lane(p, d, timing.V) for d in designs for p in chunk]
+        kept = max(0, min(nk, s + n) - s)  # the chunk's patients whose traces are kept, first in it
+        traces = True  # the numpy metrics need every lane's trace; else only the kept lanes' are copied out
+        if lean and (scenario.metric_signal == "measured" or not kept):
+            traces = np.array([i * n + j for i in range(D) for j in range(kept)], dtype=np.int64)
         # the session metrics of the paper are not the benchmark's: computed only when asked (tune pools them)
-        r = run_lanes(lanes, scenario, timing, seed, basis, traces=True, engine=used, metrics=study_metrics,
+        r = run_lanes(lanes, scenario, timing, seed, basis, traces=traces, engine=used, metrics=study_metrics,
                       bench=spec if fused else None)
         sim += r.sim_seconds
         sim_cpu += r.sim_cpu_seconds
-        ysig = r.y if scenario.metric_signal == "measured" else r.y_true
-        yl = np.ascontiguousarray(ysig.T)  # (lanes, ticks)
-        ul = np.ascontiguousarray(r.u.T)
-        m = r.bench if fused else ({} if bench_metrics == "none" else benchmark_metrics(plan.t, yl, plan.y_sp, ul, *spec))
-        n = len(chunk)
+        m = r.bench if fused else {}
+        if kept or traces is True:
+            ysig = r.y if scenario.metric_signal == "measured" else r.y_true
+            yl = np.ascontiguousarray(ysig.T)  # (lanes, ticks): every lane's, or (traces) the kept ones'
+            ul = np.ascontiguousarray(r.u.T)
+            if not fused and bench_metrics != "none":
+                m = benchmark_metrics(plan.t, yl, plan.y_sp, ul, *spec)
+            nl = yl.shape[0] // D
+            Y[:, s:s + kept] = yl.reshape(D, nl, T)[:, :kept]
+            U[:, s:s + kept] = ul.reshape(D, nl, T)[:, :kept]
         for k, v in m.items():
             metrics.setdefault(k, np.empty((D, P)))[:, s:s + n] = v.reshape(D, n)
         for k, v in r.metrics.items():
             paper_metrics.setdefault(k, np.empty((D, P)))[:, s:s + n] = np.asarray(v).reshape(D, n)
-        if s < nk:
-            a, b = s, min(nk, s + n)
-            Y[:, a:b] = yl.reshape(D, n, T)[:, : b - a]
-            U[:, a:b] = ul.reshape(D, n, T)[:, : b - a]
         if progress is not None:
             progress(min(P, s + per) / P, f"patients {min(P, s + per)}/{P}")
     return BenchmarkResult(list(designs), list(patients), scenario, timing, falling, metrics, plan.t.copy(),

@@ -97,47 +97,44 @@ def no_bench(T: int) -> tuple:
 
 @njit(cache=True, nogil=True)
 def bench_scratch(plan, T, keep):
-    """block_bench's buffers for a loop of T ticks: (the band window's _metrics_scratch, its metrics (LB, 8), float and
-    int accumulators per lane, copies of a block's marker and rate (ticks, LB) if keep (the loop's own metrics follow))."""
+    """block_bench's buffers for a loop of T ticks: (the band window's _metrics_scratch, its metrics (LB, 8), the
+    accumulators per lane (8, LB), copies of a block's marker and rate (ticks, LB) if keep (the loop's own metrics follow))."""
     TH, IV, D, AB, t, thc, FV = plan
     m = T - IV[0]
     c = T if keep else 0
-    return (_metrics_scratch(m if m > 0 else 0, thc), np.empty((LB, 8)), np.empty((8, LB)),
-            np.empty((4, LB), np.int64), np.empty((c, LB)), np.empty((c, LB)))
+    return (_metrics_scratch(m if m > 0 else 0, thc), np.empty((LB, 8)), np.empty((8, LB)), np.empty((c, LB)),
+            np.empty((c, LB)))
 
 
 @njit(cache=True, nogil=True)
-def _induction(Y, nb, b0, BM, plan, F, I):
-    """TT_min, BIS_NADIR, ST10_min, ST20_min, US (metrics.induction_metrics) over ticks 0..ki-1 into BM[ln, 0:5]."""
+def _induction(Y, nb, b0, BM, plan, F):
+    """TT_min, BIS_NADIR, ST10_min, ST20_min, US (metrics.induction_metrics) over ticks 0..ki-1 into BM[ln, 0:5].
+    Every lane loop stores each accumulator unconditionally (a min or max: a kept value as `x if c else a[b]`
+    compiles to masked stores, 5-20x slower here); a rising marker is the falling one's mirror (-y: exact)."""
     TH, IV, D, AB, t, thc, FV = plan
     ki, falling = IV[0], IV[2] != 0
+    s = 1.0 if falling else -1.0
+    tt, ex, fin, o10, o20 = F[0], F[1], F[2], F[3], F[4]
     for b in range(nb):
-        I[0, b] = I[1, b] = I[2, b] = -1  # first tick past the near edge; last tick outside +-10 %, +-20 %
-        F[0, b] = np.inf if falling else -np.inf  # the extreme, NaN skipped (np.nanmin / nanmax)
-        F[1, b] = 0.0  # finite values seen
+        tt[b] = ex[b] = np.inf  # first tick past the near edge; the extreme of s y, NaN skipped (np.nanmin)
+        fin[b] = 0.0  # finite values seen
+        o10[b] = o20[b] = -1.0  # the last tick outside +-10 %, +-20 %
     for k in range(ki):
-        thr, l10, h10, l20, h20, row = TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], Y[k]
-        if falling:
-            for b in range(nb):
-                y = row[b]
-                I[0, b] = k if (I[0, b] < 0) & (y < thr) else I[0, b]
-                F[0, b] = y if y < F[0, b] else F[0, b]
-        else:
-            for b in range(nb):
-                y = row[b]
-                I[0, b] = k if (I[0, b] < 0) & (y > thr) else I[0, b]
-                F[0, b] = y if y > F[0, b] else F[0, b]
+        thr, l10, h10, l20, h20, row, fk = s * TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], Y[k], float(k)
         for b in range(nb):
             y = row[b]
-            F[1, b] += 1.0 if abs(y) < np.inf else 0.0
-            I[1, b] = I[1, b] if (y > l10) & (y < h10) else k
-            I[2, b] = I[2, b] if (y > l20) & (y < h20) else k
+            sy = s * y
+            tt[b] = min(fk if sy < thr else np.inf, tt[b])
+            ex[b] = sy if sy < ex[b] else ex[b]
+            fin[b] += 1.0 if y - y == 0.0 else 0.0
+            o10[b] = max(-1.0 if (y > l10) & (y < h10) else fk, o10[b])
+            o20[b] = max(-1.0 if (y > l20) & (y < h20) else fk, o20[b])
     for b in range(nb):
         ln = b0 + b
-        BM[ln, 0] = t[I[0, b]] if I[0, b] >= 0 else np.nan
-        nadir = F[0, b] if F[1, b] > 0.0 else np.nan
+        BM[ln, 0] = t[int(tt[b])] if tt[b] < np.inf else np.nan
+        nadir = s * ex[b] if fin[b] > 0.0 else np.nan
         BM[ln, 1] = nadir
-        k10, k20 = I[1, b] + 1, I[2, b] + 1
+        k10, k20 = int(o10[b]) + 1, int(o20[b]) + 1
         BM[ln, 2] = t[k10] if k10 < ki else np.nan
         BM[ln, 3] = t[k20] if k20 < ki else np.nan
         v = FV[0] - nadir if falling else nadir - FV[0]
@@ -145,62 +142,85 @@ def _induction(Y, nb, b0, BM, plan, F, I):
 
 
 @njit(cache=True, nogil=True)
-def _counts(Y, UB, nb, b0, BM, plan, F, I):
+def _counts(Y, UB, nb, b0, BM, plan, F):
     """time_in_band_pct (ticks ki..) and the overdose metrics (ticks kc..) into BM[ln, 10:13]."""
     TH, IV, D, AB, t, thc, FV = plan
     ki, kc, falling = IV[0], IV[1], IV[2] != 0
     T = Y.shape[0]
+    s = 1.0 if falling else -1.0
+    inb, deep, dose = F[0], F[1], F[2]
     for b in range(nb):
-        F[2, b] = F[3, b] = F[4, b] = 0.0  # in band, past the far edge, the dose given then (mg/min x ticks)
-    for k in range(ki, T):
-        sp, bw, row = TH[5, k], TH[6, k], Y[k]
-        for b in range(nb):
-            F[2, b] += 1.0 if abs(row[b] - sp) <= bw else 0.0
-    for k in range(kc, T):
-        edge, row, ur = TH[7, k], Y[k], UB[k]
-        for b in range(nb):
-            deep = (row[b] < edge) if falling else (row[b] > edge)
-            F[3, b] += 1.0 if deep else 0.0
-            F[4, b] += ur[b] if deep else 0.0
+        inb[b] = deep[b] = dose[b] = 0.0  # in band, past the far edge, the dose given then (mg/min x ticks)
+    for k in range(min(ki, kc), T):
+        sp, bw, edge, row, ur = TH[5, k], TH[6, k], s * TH[7, k], Y[k], UB[k]
+        if k >= ki:
+            for b in range(nb):
+                inb[b] += 1.0 if abs(row[b] - sp) <= bw else 0.0
+        if k >= kc:
+            for b in range(nb):
+                d = s * row[b] < edge
+                deep[b] += 1.0 if d else 0.0
+                dose[b] += ur[b] if d else 0.0
     m, nw = T - ki, T - kc
     for b in range(nb):
         ln = b0 + b
-        BM[ln, 10] = 100.0 * (F[2, b] / m) if m > 0 else np.nan
-        BM[ln, 11] = 100.0 * F[3, b] / nw if nw > 0 else np.nan
-        BM[ln, 12] = F[4, b] * FV[1]
+        BM[ln, 10] = 100.0 * (inb[b] / m) if m > 0 else np.nan
+        BM[ln, 11] = 100.0 * deep[b] / nw if nw > 0 else np.nan
+        BM[ln, 12] = dose[b] * FV[1]
 
 
 @njit(cache=True, nogil=True)
-def _stimuli(Y, nb, b0, BM, plan, F, I):
-    """Each stimulus window's TTp_min, NADIRp, TTn_min, NADIRn (metrics.disturbance_metrics) into BM[ln, 13 + 4 i:]."""
+def _stimuli(Y, nb, b0, BM, plan, F):
+    """Each stimulus window's TTp_min, NADIRp, TTn_min, NADIRn (metrics.disturbance_metrics) into BM[ln, 13 + 4 i:]:
+    a forward pass over each window [a, b), one backward pass for every window's ticks from b on (the first hit
+    after b as the least hit index, the extreme as a running one).  Mirrored as _induction (-y); np.min's NaN
+    through a NaN count."""
     TH, IV, D, AB, t, thc, FV = plan
     falling, nd = IV[2] != 0, IV[3]
     T = Y.shape[0]
+    hit, ex, nan = F[0], F[1], F[2]
+    for i in range(nd):  # [a, b): y back past the near edge (falling: y < 1.1 y_sp), NADIRp its minimum
+        s = 1.0 if falling else -1.0
+        for b in range(nb):
+            hit[b] = ex[b] = np.inf
+            nan[b] = 0.0
+        for k in range(D[i, 0], D[i, 1]):
+            _hit_extreme(Y[k], nb, s, s * TH[8, k], float(k), hit, ex, nan)
+        _record(BM, nb, b0, 13 + 4 * i, D[i, 1] > D[i, 0], s, t, AB[i, 0], hit, ex, nan)
+    if nd == 0:
+        return
+    s = -1.0 if falling else 1.0  # from b: y back above the far edge (falling: y > 0.9 y_sp), NADIRn its maximum
+    for b in range(nb):
+        hit[b] = ex[b] = np.inf
+        nan[b] = 0.0
+    k0 = T
     for i in range(nd):
-        c = 13 + 4 * i  # (len(BENCH_COLS))
-        for part in range(2):  # the window [a, b), then the ticks from b on
-            k0, k1 = (D[i, 0], D[i, 1]) if part == 0 else (D[i, 2], T)
-            pk = (part == 0) == falling  # the extreme is the minimum and the hit is y below the threshold
-            for b in range(nb):
-                I[0, b] = -1
-                F[0, b] = np.inf if pk else -np.inf
-            for k in range(k0, k1):
-                thr, row = TH[8 + part, k], Y[k]
-                if pk:
-                    for b in range(nb):
-                        y = row[b]
-                        I[0, b] = k if (I[0, b] < 0) & (y < thr) else I[0, b]
-                        F[0, b] = y if (y < F[0, b]) | (y != y) else F[0, b]  # np.min: NaN wins
-                else:
-                    for b in range(nb):
-                        y = row[b]
-                        I[0, b] = k if (I[0, b] < 0) & (y > thr) else I[0, b]
-                        F[0, b] = y if (y > F[0, b]) | (y != y) else F[0, b]
-            for b in range(nb):
-                ln = b0 + b
-                BM[ln, c + 2 * part] = t[I[0, b]] - AB[i, part] if I[0, b] >= 0 else np.nan
-                BM[ln, c + 2 * part + 1] = F[0, b] if k1 > k0 else np.nan
+        k0 = min(k0, D[i, 2])
+        if D[i, 2] == T:
+            _record(BM, nb, b0, 15 + 4 * i, False, s, t, AB[i, 1], hit, ex, nan)
+    for k in range(T - 1, k0 - 1, -1):
+        _hit_extreme(Y[k], nb, s, s * TH[9, k], float(k), hit, ex, nan)
+        for i in range(nd):
+            if D[i, 2] == k:
+                _record(BM, nb, b0, 15 + 4 * i, True, s, t, AB[i, 1], hit, ex, nan)
 
+
+@njit(cache=True, inline="always")
+def _hit_extreme(row, nb, s, thr, fk, hit, ex, nan):
+    """One tick of _stimuli's passes: the least tick with s y < thr, the least s y (NaN skipped) and NaN count."""
+    for b in range(nb):
+        sy = s * row[b]
+        hit[b] = min(fk if sy < thr else np.inf, hit[b])
+        ex[b] = sy if sy < ex[b] else ex[b]
+        nan[b] += 0.0 if sy == sy else 1.0
+
+
+@njit(cache=True, inline="always")
+def _record(BM, nb, b0, c, any_, s, t, a, hit, ex, nan):
+    """BM[ln, c] = the hit's time less a, BM[ln, c + 1] = the extreme (NaN if a NaN was seen or no ticks)."""
+    for b in range(nb):
+        BM[b0 + b, c] = t[int(hit[b])] - a if any_ and hit[b] < np.inf else np.nan
+        BM[b0 + b, c + 1] = s * ex[b] if any_ and nan[b] == 0.0 else np.nan
 
 
 @njit(cache=True, nogil=True)
@@ -209,17 +229,17 @@ def block_bench(YB, YTB, UB, nb, b0, BM, plan, bs):
     the measured and the true marker and the rate (the marker IV[4] picks and UB are overwritten unless bs holds
     copies for the loop's own metrics); plan: bench_plan; bs: bench_scratch."""
     TH, IV, D, AB, t, thc, FV = plan
-    ms, Mt, F, I, YC, UC = bs
+    ms, Mt, F, YC, UC = bs
     Y = YTB if IV[4] != 0 else YB
     T = Y.shape[0]
     ki = IV[0]
     if ki > 0:
-        _induction(Y, nb, b0, BM, plan, F, I)
+        _induction(Y, nb, b0, BM, plan, F)
     else:
         for b in range(nb):
             BM[b0 + b, 0:5] = np.nan
-    _counts(Y, UB, nb, b0, BM, plan, F, I)
-    _stimuli(Y, nb, b0, BM, plan, F, I)
+    _counts(Y, UB, nb, b0, BM, plan, F)
+    _stimuli(Y, nb, b0, BM, plan, F)
     if T - ki > 0:
         Yv, Uv = Y, UB
         if YC.shape[0] > 0:  # the loop's own metrics read the buffers after this
