@@ -23,6 +23,119 @@ import numpy as np
 
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, njit
 
+try:  # the per-row work as one vector of the LB lanes, in LLVM IR (as kernel_metrics' row ops: numba's own loops over
+    # a row's 16 lanes compiled to scalar code, and a kept value `x if c else a[b]` to masked stores)
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    from claddaemon.study.kernel_metrics import _arrays, _c_arrays, _splat
+
+    _F64 = ir.DoubleType()
+    _VD = ir.VectorType(_F64, LB)
+
+    def _bcast(builder, x):
+        """A float64 value as a vector of LB copies."""
+        v = builder.insert_element(ir.Constant(_VD, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+        return builder.shuffle_vector(v, ir.Constant(_VD, ir.Undefined),
+                                      ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
+
+    def _rowp(builder, arr, row):
+        """Pointer to row `row` (an i64) of a (rows, LB) float64 array struct, as <LB x double>*."""
+        off = builder.mul(row, ir.Constant(ir.IntType(64), LB))
+        return builder.bitcast(builder.gep(arr.data, [off]), _VD.as_pointer())
+
+    def _acc(builder, F, r, fn):
+        """F[r] <- fn(F[r]) as one vector (r a Python int)."""
+        p = _rowp(builder, F, ir.Constant(ir.IntType(64), r))
+        builder.store(fn(builder.load(p, align=8)), p, align=8)
+
+    def _least(builder, v, a):
+        return builder.select(builder.fcmp_ordered("<", v, a), v, a)
+
+    def _count(builder, c):
+        return builder.select(c, _splat(_F64, 1.0), _splat(_F64, 0.0))
+
+    @intrinsic
+    def _ind_row(typingctx, Y, k, s, thr, l10, h10, l20, h20, F):
+        """_induction's tick k: with y = Y[k] (LB lanes), sy = s y: F[0] <- min(F[0], k if sy < thr else inf),
+        F[1] <- sy if sy < F[1] (NaN skipped), F[2] += y finite, F[3] <- max(F[3], -1 if l10 < y < h10 else k),
+        F[4] the same for l20, h20."""
+        def codegen(context, builder, sig, args):
+            a = _arrays(context, builder, sig, args)
+            Yr, kk = a[0], args[1]
+            y = builder.load(_rowp(builder, Yr, kk), align=8)
+            sy = builder.fmul(_bcast(builder, args[2]), y)
+            fk = _bcast(builder, builder.sitofp(kk, _F64))
+            hit = builder.select(builder.fcmp_ordered("<", sy, _bcast(builder, args[3])), fk, _splat(_F64, np.inf))
+            _acc(builder, a[8], 0, lambda t: _least(builder, hit, t))
+            _acc(builder, a[8], 1, lambda e: _least(builder, sy, e))
+            fin = builder.fcmp_ordered("==", builder.fsub(y, y), _splat(_F64, 0.0))
+            _acc(builder, a[8], 2, lambda c: builder.fadd(c, _count(builder, fin)))
+            for r, (lo, hi) in ((3, (args[4], args[5])), (4, (args[6], args[7]))):
+                inside = builder.and_(builder.fcmp_ordered(">", y, _bcast(builder, lo)),
+                                      builder.fcmp_ordered("<", y, _bcast(builder, hi)))
+                w = builder.select(inside, _splat(_F64, -1.0), fk)
+                _acc(builder, a[8], r, lambda o, w=w: builder.select(builder.fcmp_ordered(">", w, o), w, o))
+            return context.get_dummy_value()
+
+        if not _c_arrays((Y, types.float64, 2), (F, types.float64, 2)):
+            return None
+        return types.none(Y, k, s, thr, l10, h10, l20, h20, F), codegen
+
+    @intrinsic
+    def _band_row(typingctx, Y, k, sp, bw, F):
+        """_counts' band test at tick k: F[0] += |Y[k] - sp| <= bw (LB lanes)."""
+        def codegen(context, builder, sig, args):
+            a = _arrays(context, builder, sig, args)
+            i64v = ir.VectorType(ir.IntType(64), LB)
+            d = builder.fsub(builder.load(_rowp(builder, a[0], args[1]), align=8), _bcast(builder, args[2]))
+            ad = builder.bitcast(builder.and_(builder.bitcast(d, i64v), _splat(ir.IntType(64), 0x7FFFFFFFFFFFFFFF)), _VD)
+            inb = builder.fcmp_ordered("<=", ad, _bcast(builder, args[3]))
+            _acc(builder, a[4], 0, lambda c: builder.fadd(c, _count(builder, inb)))
+            return context.get_dummy_value()
+
+        if not _c_arrays((Y, types.float64, 2), (F, types.float64, 2)):
+            return None
+        return types.none(Y, k, sp, bw, F), codegen
+
+    @intrinsic
+    def _over_row(typingctx, Y, U, k, s, edge, F):
+        """_counts' overdose test at tick k: d = s Y[k] < edge; F[1] += d, F[2] += U[k] where d (LB lanes)."""
+        def codegen(context, builder, sig, args):
+            a = _arrays(context, builder, sig, args)
+            y = builder.load(_rowp(builder, a[0], args[2]), align=8)
+            u = builder.load(_rowp(builder, a[1], args[2]), align=8)
+            d = builder.fcmp_ordered("<", builder.fmul(_bcast(builder, args[3]), y), _bcast(builder, args[4]))
+            _acc(builder, a[5], 1, lambda c: builder.fadd(c, _count(builder, d)))
+            _acc(builder, a[5], 2, lambda c: builder.fadd(c, builder.select(d, u, _splat(_F64, 0.0))))
+            return context.get_dummy_value()
+
+        if not _c_arrays((Y, types.float64, 2), (U, types.float64, 2), (F, types.float64, 2)):
+            return None
+        return types.none(Y, U, k, s, edge, F), codegen
+
+    @intrinsic
+    def _hit_row(typingctx, Y, k, s, thr, F):
+        """_stimuli's tick k: sy = s Y[k]; F[0] <- min(F[0], k if sy < thr else inf), F[1] <- sy if sy < F[1] (NaN
+        skipped), F[2] += sy is NaN (LB lanes)."""
+        def codegen(context, builder, sig, args):
+            a = _arrays(context, builder, sig, args)
+            sy = builder.fmul(_bcast(builder, args[2]), builder.load(_rowp(builder, a[0], args[1]), align=8))
+            fk = _bcast(builder, builder.sitofp(args[1], _F64))
+            hit = builder.select(builder.fcmp_ordered("<", sy, _bcast(builder, args[3])), fk, _splat(_F64, np.inf))
+            _acc(builder, a[4], 0, lambda t: _least(builder, hit, t))
+            _acc(builder, a[4], 1, lambda e: _least(builder, sy, e))
+            _acc(builder, a[4], 2, lambda c: builder.fadd(c, _count(builder, builder.fcmp_unordered("uno", sy, sy))))
+            return context.get_dummy_value()
+
+        if not _c_arrays((Y, types.float64, 2), (F, types.float64, 2)):
+            return None
+        return types.none(Y, k, s, thr, F), codegen
+
+except ImportError:  # pragma: no cover - without numba the loops are not used
+    pass
+
 #: block_bench's columns; then DIST_COLS per stimulus window, as f"d{i}_{name}" (metrics.benchmark_metrics's keys)
 BENCH_COLS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDPE", "MDAPE", "wobble", "divergence", "GS",
               "time_in_band_pct", "time_over_band_pct", "dose_over_band_mg")
@@ -120,15 +233,7 @@ def _induction(Y, nb, b0, BM, plan, F):
         fin[b] = 0.0  # finite values seen
         o10[b] = o20[b] = -1.0  # the last tick outside +-10 %, +-20 %
     for k in range(ki):
-        thr, l10, h10, l20, h20, row, fk = s * TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], Y[k], float(k)
-        for b in range(nb):
-            y = row[b]
-            sy = s * y
-            tt[b] = min(fk if sy < thr else np.inf, tt[b])
-            ex[b] = sy if sy < ex[b] else ex[b]
-            fin[b] += 1.0 if y - y == 0.0 else 0.0
-            o10[b] = max(-1.0 if (y > l10) & (y < h10) else fk, o10[b])
-            o20[b] = max(-1.0 if (y > l20) & (y < h20) else fk, o20[b])
+        _ind_row(Y, k, s, s * TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], F)
     for b in range(nb):
         ln = b0 + b
         BM[ln, 0] = t[int(tt[b])] if tt[b] < np.inf else np.nan
@@ -151,16 +256,10 @@ def _counts(Y, UB, nb, b0, BM, plan, F):
     inb, deep, dose = F[0], F[1], F[2]
     for b in range(nb):
         inb[b] = deep[b] = dose[b] = 0.0  # in band, past the far edge, the dose given then (mg/min x ticks)
-    for k in range(min(ki, kc), T):
-        sp, bw, edge, row, ur = TH[5, k], TH[6, k], s * TH[7, k], Y[k], UB[k]
-        if k >= ki:
-            for b in range(nb):
-                inb[b] += 1.0 if abs(row[b] - sp) <= bw else 0.0
-        if k >= kc:
-            for b in range(nb):
-                d = s * row[b] < edge
-                deep[b] += 1.0 if d else 0.0
-                dose[b] += ur[b] if d else 0.0
+    for k in range(ki, T):
+        _band_row(Y, k, TH[5, k], TH[6, k], F)
+    for k in range(kc, T):
+        _over_row(Y, UB, k, s, s * TH[7, k], F)
     m, nw = T - ki, T - kc
     for b in range(nb):
         ln = b0 + b
@@ -185,7 +284,7 @@ def _stimuli(Y, nb, b0, BM, plan, F):
             hit[b] = ex[b] = np.inf
             nan[b] = 0.0
         for k in range(D[i, 0], D[i, 1]):
-            _hit_extreme(Y[k], nb, s, s * TH[8, k], float(k), hit, ex, nan)
+            _hit_row(Y, k, s, s * TH[8, k], F)
         _record(BM, nb, b0, 13 + 4 * i, D[i, 1] > D[i, 0], s, t, AB[i, 0], hit, ex, nan)
     if nd == 0:
         return
@@ -199,20 +298,10 @@ def _stimuli(Y, nb, b0, BM, plan, F):
         if D[i, 2] == T:
             _record(BM, nb, b0, 15 + 4 * i, False, s, t, AB[i, 1], hit, ex, nan)
     for k in range(T - 1, k0 - 1, -1):
-        _hit_extreme(Y[k], nb, s, s * TH[9, k], float(k), hit, ex, nan)
+        _hit_row(Y, k, s, s * TH[9, k], F)
         for i in range(nd):
             if D[i, 2] == k:
                 _record(BM, nb, b0, 15 + 4 * i, True, s, t, AB[i, 1], hit, ex, nan)
-
-
-@njit(cache=True, inline="always")
-def _hit_extreme(row, nb, s, thr, fk, hit, ex, nan):
-    """One tick of _stimuli's passes: the least tick with s y < thr, the least s y (NaN skipped) and NaN count."""
-    for b in range(nb):
-        sy = s * row[b]
-        hit[b] = min(fk if sy < thr else np.inf, hit[b])
-        ex[b] = sy if sy < ex[b] else ex[b]
-        nan[b] += 0.0 if sy == sy else 1.0
 
 
 @njit(cache=True, inline="always")
