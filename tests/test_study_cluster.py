@@ -65,3 +65,41 @@ def test_study_cli_with_local_workers_writes_the_same_table_as_without(tmp_path)
     assert "dask scheduler tcp://127.0.0.1:" in r.stderr and "2 worker(s)" in r.stderr
     for name in ("table1.csv", "sessions.csv"):
         assert (outs[0] / name).read_text() == (outs[1] / name).read_text(), name
+
+
+def test_the_figures_drawn_by_local_workers_are_those_drawn_in_one_process(tmp_path):
+    """write_outputs(pool=) has the cluster's worker processes draw the figures while it writes the tables."""
+    import re
+
+    from claddaemon.control.design import ControllerDesign, DesignBasis
+    from claddaemon.study.paper import write_outputs
+
+    basis = DesignBasis()
+    res = run_study(PATS[:4], [ControllerDesign("pid"), ControllerDesign("lqg", 1e13)], [5.0], [1e-6, 1e-4], SC,
+                    basis=basis)
+    here = write_outputs(res, tmp_path / "here", basis)
+    labels = []
+
+    class Told:
+        def stage(self, *a):
+            pass
+
+        def step(self, name):
+            labels.append(name)
+
+    with DaskScheduler(workers=2) as sched:
+        assert sched.local_processes
+        there = write_outputs(res, tmp_path / "there", basis, pool=sched, progress=Told())
+    figs = sorted(n for n in here if n.startswith("fig_"))
+    assert figs == sorted(n for n in there if n.startswith("fig_")) == sorted(
+        f"fig_{s}.{e}" for s in ("pid", "lqg", "metrics", "stability") for e in ("png", "svg"))
+    assert sorted(lab for lab in labels if lab.startswith("fig_")) == sorted(
+        f"fig_{s}.png + fig_{s}.svg" for s in ("pid", "lqg", "metrics", "stability"))
+    same_svg = re.compile(r'(id|href|clip-path)="[^"]*"|<dc:date>[^<]*</dc:date>')  # per-process hash salt, date
+    for n in figs:
+        a, b = (tmp_path / "here" / n).read_bytes(), (tmp_path / "there" / n).read_bytes()
+        if n.endswith(".svg"):
+            a, b = (same_svg.sub("", x.decode()) for x in (a, b))
+        assert a == b, n
+    with DaskScheduler(workers=1, processes=False) as threads:
+        assert not threads.local_processes  # threads of this process share one matplotlib: not a figure pool

@@ -371,31 +371,35 @@ def _abort(writer: SessionWriter) -> None:
 
 
 def _run(a, writer, patients, designs, Tus, Vs, scenario, basis, Ty, engine, setup, created, sched=None) -> int:
-    """Run the study (its sessions to `writer` as the chunks finish) and write the other outputs; the scheduler
-    is closed when the simulation ends."""
+    """Run the study (its sessions to `writer` as the chunks finish) and write the other outputs; a local
+    cluster's workers draw the figures; the scheduler is closed when the outputs are written."""
     progress = Progress()
     try:
         if sched is None and a.scheduler:
             sched = _scheduler(a)
             if sched is None:
                 return 2
-        res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, progress=progress,
-                        engine=engine, chunk_lanes=a.chunk_lanes, scheduler=sched,
-                        memory_limit=None if a.max_memory is None else int(a.max_memory * (1 << 30)),
-                        estimator=a.estimator, sessions=writer)
-        writer.close()
-    except ValueError as e:  # found late (e.g. the memory estimate against --max-memory): no empty --out left
-        _abort(writer)
-        if created:
-            with contextlib.suppress(OSError):
-                a.out.rmdir()  # only if still empty
-        print(f"claddaemon study: {e}", file=sys.stderr)
-        return 2
+        try:
+            res = run_study(patients, designs, Tus, Vs, scenario, a.seed, basis, Ty_s=Ty, progress=progress,
+                            engine=engine, chunk_lanes=a.chunk_lanes, scheduler=sched,
+                            memory_limit=None if a.max_memory is None else int(a.max_memory * (1 << 30)),
+                            estimator=a.estimator, sessions=writer)
+            writer.close()
+        except ValueError as e:  # found late (e.g. the memory estimate against --max-memory): no empty --out left
+            _abort(writer)
+            if created:
+                with contextlib.suppress(OSError):
+                    a.out.rmdir()  # only if still empty
+            print(f"claddaemon study: {e}", file=sys.stderr)
+            return 2
+        pool = sched if sched is not None and sched.local_processes and not a.no_figures else None
+        if sched is not None and pool is None:
+            sched.close()
+        paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup, estimator=a.estimator,
+                              progress=progress, figure_style=a.figure_style, pool=pool)
     finally:
         if sched is not None:
             sched.close()
-    paths = write_outputs(res, a.out, basis, figures=not a.no_figures, setup=setup, estimator=a.estimator,
-                          progress=progress, figure_style=a.figure_style)
     found = paper_findings(res.table_rows())
     if found:
         failed = [f"{name} ({detail})" for name, ok, detail in found if not ok]

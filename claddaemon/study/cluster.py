@@ -14,7 +14,7 @@ dask.distributed is an optional dependency: `pip install 'claddaemon[cluster]'`.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Iterator
 
 
 class ClusterError(RuntimeError):
@@ -37,7 +37,7 @@ class DaskScheduler:
         d = _distributed()
         if (address is None) == (workers is None):
             raise ValueError("give either a scheduler address or a number of local workers")
-        self.cluster = None
+        self.cluster, self.processes = None, processes
         try:
             if address is None:
                 if workers < 1:
@@ -63,12 +63,28 @@ class DaskScheduler:
     def n_workers(self) -> int:
         return len(self.client.scheduler_info()["workers"])
 
+    @property
+    def local_processes(self) -> bool:
+        """True for a cluster of worker processes started here: they share this machine's file system, and each
+        has a matplotlib of its own (study.plots.start_figures)."""
+        return self.cluster is not None and self.processes
+
     def run(self, fn: Callable, tasks: list[tuple], collect: Callable) -> None:
         """fn(*task) for every task on the cluster; collect(result, n_done) here as each one finishes."""
+        for n, (_, result) in enumerate(self.map_unordered(fn, tasks), 1):
+            collect(result, n)
+
+    def map_unordered(self, fn: Callable, tasks: list[tuple]) -> Iterator[tuple[int, object]]:
+        """Submit fn(*task) for every task now, in this order; (task index, result) as each one finishes."""
         d = _distributed()
         futures = [self.client.submit(fn, *t, pure=False) for t in tasks]
-        for i, fut in enumerate(d.as_completed(futures), 1):
-            collect(fut.result(), i)
+        index = {f.key: i for i, f in enumerate(futures)}
+        return self._results(d.as_completed(futures), index)
+
+    @staticmethod
+    def _results(done, index: dict) -> Iterator[tuple[int, object]]:
+        for fut in done:
+            yield index[fut.key], fut.result()
             fut.release()
 
     def warm(self, fn: Callable) -> None:

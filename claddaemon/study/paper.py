@@ -11,6 +11,7 @@ from .atomic import write_text
 from ..control.design import PAPER_DESIGNS, DesignBasis, design_report
 from ..model import NOMINAL
 from .chunks import LaneGrid
+from . import plots
 from .runner import StudyResult, table_columns, write_csv
 from .sessions_out import SessionWriter
 
@@ -174,16 +175,16 @@ def findings_markdown(findings: list[tuple[str, bool, str]], setup: str | None =
 
 def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool = True,
                   setup: str | None = None, progress=None, figure_style: str = "screen",
-                  estimator: str = "steady", sessions_format: str = "csv") -> dict[str, Path]:
+                  estimator: str = "steady", sessions_format: str = "csv", pool=None) -> dict[str, Path]:
     """Every output of a study into `out`; setup: see table1_markdown; estimator: the study's LQG/ILQG
     estimator (the sampled-loop check's); the sessions: res.sessions_path if run_study wrote them as
     the chunks finished, else written here as `sessions_format` ("csv" | "parquet"); progress: a
     study.progress.Progress, told of each output (a figure counts once, labelled with its PNG and SVG);
-    figure_style: plots.STYLES ("screen": one grid per figure; "column": one condition per figure)."""
+    figure_style: plots.STYLES ("screen": one grid per figure; "column": one condition per figure);
+    pool: a study.cluster.DaskScheduler on this machine, whose workers draw the figures while the tables
+    are written here (plots.start_figures)."""
     if progress is not None:
-        from .plots import figure_count
-
-        progress.stage("write outputs", 4 + (figure_count(res, figure_style) + 1 if figures else 0))
+        progress.stage("write outputs", 4 + (plots.figure_count(res, figure_style) + 1 if figures else 0))
 
     def done(name):
         if progress is not None:
@@ -191,6 +192,8 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
 
     out.mkdir(parents=True, exist_ok=True)
     rows = res.table_rows()
+    figs = plots.start_figures(_figure_jobs(res, out, basis, rows, figure_style, pool is not None), pool) \
+        if figures else None
     paths = {"table1.csv": out / "table1.csv"}
     write_csv(paths["table1.csv"], rows, table_columns(rows))
     done("table1.csv")
@@ -220,13 +223,19 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
     write_text(paths["design.json"], json.dumps(designs, indent=2))
     done("design.json")
     if figures:
-        from .plots import metrics_figure, trajectory_figures
-
-        from .plots import files_label
-
-        paths.update(trajectory_figures(res, out, done=done, style=figure_style))
-        paths.update(metrics_figure(res, out, paper_medians(), style=figure_style, done=done))
-        saved = stability.stability_figure(res.designs(), basis, sorted({g.timing.Tu_s for g in res.groups}), rows, out)
-        paths.update(saved)
-        done(files_label(saved))
+        paths.update(plots.finish_figures(figs, done))
     return paths
+
+
+def _figure_jobs(res: StudyResult, out: Path, basis: DesignBasis, rows: list[dict], style: str,
+                 costly_first: bool) -> list[tuple]:
+    """The figures' jobs (plots.start_figures): trajectories, metrics, stability; costly_first: the trajectory
+    figures with the most panels first, then the stability figure (for workers taking jobs in turn)."""
+    from . import stability
+
+    traj = plots.trajectory_jobs(res, out, style=style)
+    if costly_first:
+        traj.sort(key=lambda j: -len(j[4]) * len(j[5]))  # designs x conditions
+    stab = (stability.stability_figure, res.designs(), basis, sorted({g.timing.Tu_s for g in res.groups}), rows, out)
+    metrics = plots.metrics_jobs(res, out, paper_medians(), style=style)
+    return traj + [stab] + metrics if costly_first else traj + metrics + [stab]

@@ -117,7 +117,10 @@ class FigureStyle:
     def rc(self) -> dict:
         return {"font.size": self.font, "axes.titlesize": self.font + 1, "axes.labelsize": self.font,
                 "legend.fontsize": self.font, "xtick.labelsize": self.tick, "ytick.labelsize": self.tick,
-                "svg.fonttype": "none"}
+                "svg.fonttype": "none",
+                # titles at the axes' top (what the automatic placement gives without top ticks or offset text),
+                # so a draw does not measure every y axis three times per panel to place them
+                "axes.titley": 1.0}
 
 
 STYLES = {"screen": FigureStyle("screen", 3.6, 2.3, 9, 8, 7),
@@ -172,23 +175,68 @@ def _figures_of(st: FigureStyle, stem: str, conds: list) -> list[tuple[str, list
     return [(stem, conds)]
 
 
-def _write(plt, fig, out: Path, stem: str, paths: dict, done) -> None:
-    """Save fig as stem.png/.svg into out, add its paths, close it, tell done(its files)."""
-    saved = _save(fig, out, stem)
-    paths.update(saved)
-    plt.close(fig)
-    if done is not None:
-        done(files_label(saved))
+def _saved(plt, fig, out: Path, stem: str) -> dict[str, Path]:
+    """Save fig as stem.png/.svg into out and close it; its files."""
+    try:
+        return _save(fig, out, stem)
+    finally:
+        plt.close(fig)
+
+
+def lay_out(fig, rect=None) -> None:
+    """tight_layout within rect (if given), then measure the crop that savefig's bbox_inches="tight" finds at
+    DPI (one draw without output) and keep it as fig.crop_inches, so that the PNG and the SVG are saved with it
+    rather than each measuring it with a draw of its own.  Call it last, when the figure is complete."""
+    import matplotlib.pyplot as plt
+
+    if rect is not None:
+        fig.tight_layout(rect=rect)
+    fig.set_layout_engine(None)  # laid out: savefig needs no draw for a layout engine
+    dpi = fig.dpi
+    fig.set_dpi(DPI)
+    try:
+        fig.draw_without_rendering()
+        fig.crop_inches = fig.get_tightbbox().padded(plt.rcParams["savefig.pad_inches"])
+    finally:
+        fig.set_dpi(dpi)
 
 
 def _save(fig, out: Path, stem: str) -> dict[str, Path]:
+    """fig as stem.png and stem.svg in out, cropped to fig.crop_inches (lay_out) or else "tight"."""
     paths = {}
+    crop = getattr(fig, "crop_inches", "tight")
     for ext in FORMATS:
         p = out / f"{stem}.{ext}"
         with atomic_path(p) as tmp:  # never a truncated figure under its final name (a SIGTERM while drawing)
-            fig.savefig(tmp, dpi=DPI, bbox_inches="tight", format=ext)
+            fig.savefig(tmp, dpi=DPI, bbox_inches=crop, format=ext)
         paths[p.name] = p
     return paths
+
+
+def _call(fn, *args):
+    return fn(*args)
+
+
+def start_figures(jobs: list[tuple], pool=None):
+    """Start the figure jobs (fn, *args; each writes its files and returns them, {name: path}): on `pool` (a
+    study.cluster.DaskScheduler whose workers share this file system) all now, in this order; without one, here,
+    one after another as finish_figures asks.  The (job index, files) of each as it finishes."""
+    return enumerate(_call(*j) for j in jobs) if pool is None else pool.map_unordered(_call, jobs)
+
+
+def finish_figures(started, done=None) -> dict[str, Path]:
+    """Wait for start_figures' jobs, done(label) as each one finishes (label: its files); the paths in job order."""
+    by_job = {}
+    for i, saved in started:
+        by_job[i] = saved
+        if done is not None:
+            done(files_label(saved))
+    return {k: v for i in sorted(by_job) for k, v in by_job[i].items()}
+
+
+def draw_figures(jobs: list[tuple], done=None, pool=None) -> dict[str, Path]:
+    """start_figures then finish_figures."""
+    return finish_figures(start_figures(jobs, pool), done)
 
 
 def _draw(ax, t, pct, sample, nom, note: str, title: str = "", small: float = 7):
@@ -336,34 +384,52 @@ def _trajectory_figure(plt, st: FigureStyle, kind: str, designs: list, conds: li
         fig.suptitle(f"{kind.upper()}: marker y and infusion rate u over the session, "
                      f"nominal patient and cohort", fontsize=12)
     _thin_ticks(fig, st)
-    fig.tight_layout(rect=(0, legend_h * 0.83 / (st.panel_h * nrow + legend_h), 1, 1))
+    lay_out(fig, rect=(0, legend_h * 0.83 / (st.panel_h * nrow + legend_h), 1, 1))
     return fig
+
+
+def draw_trajectory(out: Path, st: FigureStyle, kind: str, designs: list, conds: list, cells: dict, scenario,
+                    stem: str) -> dict[str, Path]:
+    """One trajectory figure written as stem.png/.svg (a job of draw_figures)."""
+    plt = _pyplot(st)
+    return _saved(plt, _trajectory_figure(plt, st, kind, designs, conds, cells, scenario), out, stem)
+
+
+def trajectory_jobs(res, out: Path, cells: dict | None = None, style="screen") -> list[tuple]:
+    """The jobs (draw_figures) of trajectory_figures; each carries only its own cells."""
+    st = _style(style)
+    cells = cell_summaries(res) if cells is None else cells
+    conds = list(dict.fromkeys((Tu, V) for _, Tu, V in cells))
+    scenario = next((g.plan.scenario for g in getattr(res, "groups", ()) if getattr(g, "plan", None) is not None), None)
+    jobs = []
+    for kind in controller_kinds():
+        designs = list(dict.fromkeys(d for d, _, _ in cells if d.kind == kind))
+        for stem, cs in _figures_of(st, f"fig_{kind}", conds) if designs else ():
+            mine = {k: c for k, c in cells.items() if k[0] in designs and (k[1], k[2]) in cs}
+            jobs.append((draw_trajectory, out, st, kind, designs, cs, mine, scenario, stem))
+    return jobs
 
 
 def trajectory_figures(res, out: Path, cells: dict | None = None, done=None, style="screen") -> dict[str, Path]:
     """fig_<kind>.png/.svg: rows = (y, u) per design of that kind, columns = (T_u, V) conditions; with
     style "column", one figure per condition, fig_<kind>_<Tu5_V1e-4>. done(label) is called after each
     figure is written (label: its files)."""
-    st = _style(style)
-    plt = _pyplot(st)
-    cells = cell_summaries(res) if cells is None else cells
-    conds = list(dict.fromkeys((Tu, V) for _, Tu, V in cells))
-    scenario = next((g.plan.scenario for g in getattr(res, "groups", ()) if getattr(g, "plan", None) is not None), None)
-    paths = {}
-    for kind in controller_kinds():
-        designs = list(dict.fromkeys(d for d, _, _ in cells if d.kind == kind))
-        if not designs:
-            continue
-        for stem, cs in _figures_of(st, f"fig_{kind}", conds):
-            _write(plt, _trajectory_figure(plt, st, kind, designs, cs, cells, scenario), out, stem, paths, done)
-    return paths
+    return draw_figures(trajectory_jobs(res, out, cells, style), done)
+
+
+def group_configs(g) -> list[tuple]:
+    """The (design, V) pairs of a group's lanes, each once: a chunked study's LaneGrid's configs (its 10^6 lanes
+    are not made), else found lane by lane."""
+    if hasattr(g.lanes, "configs"):
+        return list(g.lanes.configs)
+    return list(dict.fromkeys((ln.design, ln.V) for ln in g.lanes))
 
 
 def figure_count(res, style="screen") -> int:
     """How many figures (one counted output each, PNG + SVG) trajectory_figures + metrics_figure write."""
     st = _style(style)
-    kinds = {ln.design.kind for g in res.groups for ln in g.lanes}
-    conds = {(g.timing.Tu_s, ln.V) for g in res.groups for ln in g.lanes}
+    kinds = {d.kind for g in res.groups for d, _ in group_configs(g)}
+    conds = {(g.timing.Tu_s, V) for g in res.groups for _, V in group_configs(g)}
     return (len(kinds) + 1) * (len(conds) if st.one_condition else 1)
 
 
@@ -428,32 +494,43 @@ def metrics_figure(res, out: Path, paper: dict | None = None, style="screen", do
     the percentiles.  paper: {(kind, rho, KI, Tu_s, V): (inacc med, bias med)} draws the paper's Table 1
     medians as diamonds where the configuration is one it reported.
     """
+    return draw_figures(metrics_jobs(res, out, paper, style), done)
+
+
+METRICS = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
+
+
+def metrics_jobs(res, out: Path, paper: dict | None = None, style="screen") -> list[tuple]:
+    """The jobs (draw_figures) of metrics_figure, each with its boxes' statistics (box_stats, computed here:
+    a job carries no cohort-sized array)."""
     st = _style(style)
-    plt = _pyplot(st)
     by_cell = _cohort_cells(res)
-    conds = list(by_cell)
-    groups = {(g.timing.Tu_s, V): g for g in res.groups for V in {ln.V for ln in g.lanes}}
+    groups = {(g.timing.Tu_s, V): g for g in res.groups for _, V in group_configs(g)}
     designs = list(dict.fromkeys(d for c in by_cell.values() for d in c))
-    paths = {}
-    for stem, cs in _figures_of(st, "fig_metrics", conds):
-        _write(plt, _metrics_figure(plt, st, cs, by_cell, groups, designs, paper), out, stem, paths, done)
-    return paths
+    boxes = {cond: {m: [(d, box_stats(np.asarray(groups[cond].metrics[m])[np.asarray(by_cell[cond][d])]))
+                        for d in designs if d in by_cell[cond]] for m, _ in METRICS} for cond in by_cell}
+    return [(draw_metrics, out, st, cs, {c: boxes[c] for c in cs}, designs, paper, stem)
+            for stem, cs in _figures_of(st, "fig_metrics", list(by_cell))]
 
 
-def _metrics_figure(plt, st: FigureStyle, conds, by_cell, groups, designs, paper):
+def draw_metrics(out: Path, st: FigureStyle, conds: list, boxes: dict, designs: list, paper, stem: str) -> dict[str, Path]:
+    """One metrics figure written as stem.png/.svg (a job of draw_figures); boxes: {cond: {metric: [(design,
+    box_stats)]}}."""
+    plt = _pyplot(st)
+    return _saved(plt, _metrics_figure(plt, st, conds, boxes, designs, paper), out, stem)
+
+
+def _metrics_figure(plt, st: FigureStyle, conds, boxes, designs, paper):
     from matplotlib.lines import Line2D
 
     width = (max(2.6, 0.62 * len(designs) + 0.5) * len(conds) + 0.6) if not st.one_condition else st.panel_w
     fig, axes = plt.subplots(2, len(conds), figsize=(width, 7.0 if not st.one_condition else 4.6),
                              squeeze=False, sharey="row")
-    metrics = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
     shown_paper = thinned = False
     for ci, cond in enumerate(conds):
-        g = groups[cond]
-        for ri, (m, label) in enumerate(metrics):
+        for ri, (m, label) in enumerate(METRICS):
             ax = axes[ri, ci]
-            ds = [d for d in designs if d in by_cell[cond]]
-            stats = [box_stats(np.asarray(g.metrics[m])[np.asarray(by_cell[cond][d])]) for d in ds]
+            ds, stats = [d for d, _ in boxes[cond][m]], [b for _, b in boxes[cond][m]]
             ax.bxp(stats, widths=0.6, patch_artist=True,
                    boxprops=dict(facecolor="0.85", edgecolor="k", lw=0.8),
                    medianprops=dict(color="k", lw=1.4), flierprops=dict(marker=".", ms=3, mec="0.4"))
@@ -486,5 +563,5 @@ def _metrics_figure(plt, st: FigureStyle, conds, by_cell, groups, designs, paper
     fig.legend(handles=handles, loc="lower center", ncol=len(handles) if not st.one_condition else 1, frameon=False)
     if not st.one_condition:
         fig.suptitle("Session metrics per design across the cohort (nominal excluded)", fontsize=12)
-    fig.tight_layout(rect=(0, 0.05 if not st.one_condition else 0.04 + 0.045 * len(handles), 1, 1))
+    lay_out(fig, rect=(0, 0.05 if not st.one_condition else 0.04 + 0.045 * len(handles), 1, 1))
     return fig

@@ -38,6 +38,7 @@ class StudyResult:
     sim_cpu_seconds: float = 0.0
     memory_estimate: int = 0  # bytes, check_memory's estimate of the peak
     sessions_path: Path | None = None  # where the sessions were written as the chunks finished (run_study sessions=)
+    _rows: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)  # table_rows, made once
 
     def designs(self) -> list[ControllerDesign]:
         """The study's designs, each once, in grid order."""
@@ -90,7 +91,13 @@ class StudyResult:
                        for i, ln in enumerate(g.lanes)]
 
     def table_rows(self, include_nominal: bool = False) -> list[dict]:
-        """Median (min, max) over the cohort per configuration (nominal excluded, as in the paper)."""
+        """Median (min, max) over the cohort per configuration (nominal excluded, as in the paper); computed once
+        (0.6 s at 10^6 sessions), a fresh copy of each row every call."""
+        if include_nominal not in self._rows:
+            self._rows[include_nominal] = self._table_rows(include_nominal)
+        return [dict(r) for r in self._rows[include_nominal]]
+
+    def _table_rows(self, include_nominal: bool) -> list[dict]:
         sel: dict = {}
         for g in self.groups:
             if isinstance(g.lanes, LaneGrid):

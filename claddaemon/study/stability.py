@@ -119,7 +119,7 @@ def stability_figure(designs, basis: DesignBasis, run_Tus: list[float], rows: li
                      grid_s=None) -> dict[str, Path]:
     """fig_stability: spectral radius over T_u per design (left) and the cohort's median inaccuracy at the
     study's T_u (right), the unstable region shaded."""
-    from .plots import _pyplot, _save, design_label
+    from .plots import _pyplot, _saved, design_label, lay_out
 
     plt = _pyplot()
     grid = np.asarray(grid_s if grid_s is not None else np.arange(2.0, 30.01, 1.0))
@@ -159,6 +159,5 @@ def stability_figure(designs, basis: DesignBasis, run_Tus: list[float], rows: li
     bx.set_yscale("log")
     bx.set_title("this study: cohort median inaccuracy", loc="left")
     bx.grid(True, lw=0.3, color="0.85")
-    paths = _save(fig, out, "fig_stability")
-    plt.close(fig)
-    return paths
+    lay_out(fig)
+    return _saved(plt, fig, out, "fig_stability")
