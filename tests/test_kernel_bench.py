@@ -67,6 +67,7 @@ def test_fused_equals_benchmark_metrics_on_traces_with_nan_constant_and_empty_wi
     bw = 0.2 * sp + 1e-12 * np.abs(sp)
     y[11] = sp + 0.2 * sp * (1.0 + 1e-13)  # in the band by its 1e-12 |y_sp| only
     assert ((np.abs(y[11] - sp) > 0.2 * sp) & (np.abs(y[11] - sp) <= bw)).all()
+    y[12, :6] = np.inf  # the whole of the 0.5-min induction window below: no finite value, a NaN nadir
     u = rng.uniform(0.0, 10.0, (n, T))
     stimuli = ((12.0, 18.0), (30.0, 35.0), (59.0, 70.0), (80.0, 90.0))  # the last two: past the end
     for spec in ((10.0, falling, stimuli, 3.0), (10.0, falling, (), 0.0), (0.5, falling, stimuli[:1], 59.99)):
