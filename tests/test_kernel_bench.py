@@ -93,13 +93,14 @@ def _both(model, n, sc=None, **kw):
     return got, ref, sc
 
 
-@pytest.mark.parametrize("study_metrics", [False, True])
-def test_the_paper_kernels_fused_benchmark_metrics_equal_the_numpy_path(study_metrics):
+@pytest.mark.parametrize("study_metrics, signal", [(False, "measured"), (True, "measured"), (False, "true")])
+def test_the_paper_kernels_fused_benchmark_metrics_equal_the_numpy_path(study_metrics, signal):
     """Paper model (pid_kernel, lqg_kernel), an open-loop induction of 2 min (overdose window from 2 min), in chunks
     of 3 patients (the later ones keep no trace); with the loops' own session metrics too (their buffers copied
-    before the band medians overwrite them)."""
+    before the band medians overwrite them); and on the true marker (Scenario.metric_signal "true")."""
     pats, sc, tm, basis = setup("paper", 1)
-    got, ref, _ = _both("paper", 20, sc.replace(induction_min=2.0), study_metrics=study_metrics, chunk_lanes=9)
+    sc = sc.replace(induction_min=2.0, metric_signal=signal)
+    got, ref, _ = _both("paper", 20, sc, study_metrics=study_metrics, chunk_lanes=9)
     assert_same(got.metrics, ref.metrics, "paper")
     assert np.isfinite(got.metrics["MDAPE"]).all() and np.isfinite(got.metrics["TT_min"]).any()
     if study_metrics:
