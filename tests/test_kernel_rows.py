@@ -37,9 +37,11 @@ def _ranges(rng, keys):
 
 
 @kernel.njit
-def _pe_rows(V, ys, tj, S):
-    for j in range(V.shape[0]):
-        km._pe_row(V, j, ys[j], tj[j], S)
+def _pe_rows(V, U, k0, ys, tj, S):
+    for j in range(k0):  # (u only)
+        km._pe_row(V, U, j, 0.0, 0.0, S, False)
+    for j in range(k0, V.shape[0]):
+        km._pe_row(V, U, j, ys[j], tj[j], S, True)
 
 
 @kernel.njit
@@ -88,18 +90,23 @@ def test_pe_row_is_the_scalar_pe_and_sums_in_tick_order():
         y = 50.0 + 20.0 * _rows(rng)
         ys = rng.choice([50.0, 40.0, 1e-300, np.inf, 0.0], y.shape[0])
         tj = rng.standard_normal(y.shape[0])
+        u, k0 = _rows(rng), 37
         V, S = y.copy(), np.zeros((6, LB))
-        _pe_rows(V, ys, tj, S)
+        _pe_rows(V, u, k0, ys, tj, S)
         pe = (y - ys[:, None]) * 100.0 / ys[:, None]
+        pe[:k0] = y[:k0]  # (before the window: left as it is)
         ref = np.zeros((6, LB))
         for j in range(y.shape[0]):  # the same operations in the same order, one tick at a time
+            ref[3] += u[j]
+            if j < k0:
+                continue
             a = np.abs(pe[j])
             ref[0] += a
             ref[1] += a * tj[j]
             ref[2] += np.where(a <= 10.0, 1.0, 0.0)
             ref[4] += np.where(pe[j] == pe[j], 0.0, 1.0)
     assert np.array_equal(V.view(np.uint64), pe.view(np.uint64))
-    assert np.array_equal(S.view(np.uint64), ref.view(np.uint64)) and ref[4].min() > 0 and S[3].max() == 0.0
+    assert np.array_equal(S.view(np.uint64), ref.view(np.uint64)) and ref[4].min() > 0
 
 
 def test_hist_row_counts_the_signed_bins():

@@ -118,33 +118,38 @@ try:
         return types.int64(V, j, c, r0, r1, cnt), codegen
 
     @intrinsic
-    def _pe_row(typingctx, V, j, ys, tj, S):
-        """Row j of V (ticks, LB) float64 as one vector: PE = (V[j] - ys) * 100 / ys written over it, and into S (6, LB)
-        float64: S[0] += |PE|, S[1] += |PE| tj, S[2] += |PE| <= 10, S[4] += PE is NaN (_block_sums' sums, per lane)."""
+    def _pe_row(typingctx, V, U, j, ys, tj, S, pe_too):
+        """Row j of V and U (ticks, LB) float64 as vectors into S (6, LB) float64: S[3] += U[j]; if pe_too (a literal
+        bool), also PE = (V[j] - ys) * 100 / ys written over V[j], S[0] += |PE|, S[1] += |PE| tj, S[2] += |PE| <= 10,
+        S[4] += PE is NaN (_block_sums' sums, per lane)."""
         def codegen(context, builder, sig, args):
             i64, f64 = ir.IntType(64), ir.DoubleType()
             vd, vt = ir.VectorType(f64, LB), ir.VectorType(i64, LB)
             a = _arrays(context, builder, sig, args)
-            pv = builder.bitcast(builder.gep(a[0].data, [builder.mul(args[1], ir.Constant(i64, LB))]), vd.as_pointer())
-            ysv = builder.insert_element(ir.Constant(vd, ir.Undefined), args[2], ir.Constant(ir.IntType(32), 0))
-            ysv = builder.shuffle_vector(ysv, ir.Constant(vd, ir.Undefined), ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
-            tjv = builder.insert_element(ir.Constant(vd, ir.Undefined), args[3], ir.Constant(ir.IntType(32), 0))
-            tjv = builder.shuffle_vector(tjv, ir.Constant(vd, ir.Undefined), ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
-            pe = builder.fdiv(builder.fmul(builder.fsub(builder.load(pv, align=8), ysv), _splat(f64, 100.0)), ysv)
-            builder.store(pe, pv, align=8)
-            ab = builder.bitcast(builder.and_(builder.bitcast(pe, vt), _splat(i64, _MAG)), vd)
-            one, zero = _splat(f64, 1.0), _splat(f64, 0.0)
-            terms = (ab, builder.fmul(ab, tjv), builder.select(builder.fcmp_ordered("<=", ab, _splat(f64, 10.0)), one, zero),
-                     None, builder.select(builder.fcmp_unordered("uno", pe, pe), one, zero))
+            off = builder.mul(args[2], ir.Constant(i64, LB))
+            terms = [None, None, None, _vec(builder, a[1], off, vd), None]
+            if pe_too.literal_value:
+                pv = builder.bitcast(builder.gep(a[0].data, [off]), vd.as_pointer())
+                ysv, tjv = (builder.shuffle_vector(builder.insert_element(ir.Constant(vd, ir.Undefined), x, ir.Constant(
+                    ir.IntType(32), 0)), ir.Constant(vd, ir.Undefined), ir.Constant(ir.VectorType(ir.IntType(32), LB), [0] * LB))
+                    for x in args[3:5])
+                pe = builder.fdiv(builder.fmul(builder.fsub(builder.load(pv, align=8), ysv), _splat(f64, 100.0)), ysv)
+                builder.store(pe, pv, align=8)
+                ab = builder.bitcast(builder.and_(builder.bitcast(pe, vt), _splat(i64, _MAG)), vd)
+                one, zero = _splat(f64, 1.0), _splat(f64, 0.0)
+                terms[0], terms[1] = ab, builder.fmul(ab, tjv)
+                terms[2] = builder.select(builder.fcmp_ordered("<=", ab, _splat(f64, 10.0)), one, zero)
+                terms[4] = builder.select(builder.fcmp_unordered("uno", pe, pe), one, zero)
             for r, t in enumerate(terms):
                 if t is not None:
-                    sp = builder.bitcast(builder.gep(a[4].data, [ir.Constant(i64, r * LB)]), vd.as_pointer())
+                    sp = builder.bitcast(builder.gep(a[5].data, [ir.Constant(i64, r * LB)]), vd.as_pointer())
                     builder.store(builder.fadd(builder.load(sp, align=8), t), sp, align=8)
             return context.get_dummy_value()
 
-        if not _c_arrays((V, types.float64, 2), (S, types.float64, 2)):
+        if not (_c_arrays((V, types.float64, 2), (U, types.float64, 2), (S, types.float64, 2))
+                and isinstance(pe_too, types.BooleanLiteral)):
             return None
-        return types.none(V, j, ys, tj, S), codegen
+        return types.none(V, U, j, ys, tj, S, pe_too), codegen
 
     @intrinsic
     def _hist_row(typingctx, W, j, H):
@@ -284,7 +289,9 @@ def _kth2(a, k, rs, hist):
 _MB = 5  # mantissa bits per bin: 32 bins per binade (each bin 1/64-1/32 of the values it holds)
 _NB = 20  # binades, the same for every lane (no pass for its largest |x|): |x| in [2^-10, 2^10) (PE in %)
 _NQ = _NB << _MB  # bins of |x|; x has 2 _NQ; smaller |x| share the two bins next to zero, larger the end bins
-_SORT_MAX = 96  # a collected bucket up to this size is selected (_select); a larger one radix-selected (_kth_prev)
+# a collected bucket up to this size is quickselected (_select), a larger one radix-selected (_kth_prev); per median
+# of n uniform values, one process (11:25 UTC): n 96 0.23 vs 1.55 us, 250 0.70 vs 2.95, 500 0.90 vs 3.54, 1000 2.86 vs 5.33
+_SORT_MAX = 512
 
 
 def _qlo(top: float) -> int:
@@ -385,11 +392,10 @@ def _block_sums(YB, UB, nb, ysp, k0, thc, S):
     of all LB lanes at once; the lanes past nb are scratch)."""
     T = YB.shape[0]
     S[:, :] = 0.0
-    for k in range(T):
-        for b in range(nb):
-            S[3, b] += UB[k, b]
+    for k in range(k0):
+        _pe_row(YB, UB, k, 0.0, 0.0, S, False)
     for j in range(T - k0):
-        _pe_row(YB, k0 + j, ysp[k0 + j], thc[j], S)
+        _pe_row(YB, UB, k0 + j, ysp[k0 + j], thc[j], S, True)
 
 
 @njit(cache=True, nogil=True)
