@@ -406,14 +406,17 @@ def _collect(V, W, k0, nb, R, C, B, T, x, ape):
     r0, r1, r2, r3 = R[0], R[1], R[2], R[3]
     for j in range(k0, V.shape[0]):
         m = _row_mask(W, j, r0, r1, r2, r3) & keep
-        while m:
-            i = _ctz(m)
-            m &= m - 1
-            if i < LB:
-                B[i * T + C[0, i]] = V[j, i]
-                C[0, i] += 1
-            else:
-                b = i - LB
+        if m:  # (x's bits, then |x|'s: no branch on which; 0.91-0.93 vs 0.97-0.98 ns per value)
+            mx = m & ((1 << LB) - 1)
+            while mx:
+                b = _ctz(mx)
+                mx &= mx - 1
+                B[b * T + C[0, b]] = V[j, b]
+                C[0, b] += 1
+            ma = m >> LB
+            while ma:
+                b = _ctz(ma)
+                ma &= ma - 1
                 C[1, b] += 1
                 B[(b + 1) * T - C[1, b]] = abs(V[j, b])
 
