@@ -191,9 +191,11 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
             progress.step(name)
 
     out.mkdir(parents=True, exist_ok=True)
+    # the trajectory figures first (their inputs are ready), then the table rows the stability figure needs
+    figs = [plots.start_figures(_trajectory_jobs(res, out, figure_style, pool is not None), pool)] if figures else []
     rows = res.table_rows()
-    figs = plots.start_figures(_figure_jobs(res, out, basis, rows, figure_style, pool is not None), pool) \
-        if figures else None
+    if figures:
+        figs.append(plots.start_figures(_other_figure_jobs(res, out, basis, rows, figure_style), pool))
     paths = {"table1.csv": out / "table1.csv"}
     write_csv(paths["table1.csv"], rows, table_columns(rows))
     done("table1.csv")
@@ -222,20 +224,24 @@ def write_outputs(res: StudyResult, out: Path, basis: DesignBasis, figures: bool
             designs[f"Tu={g.timing.Tu_s:g}s V={V:g}"] = design_report(basis, g.timing.Tu, V, g.timing.Ty)
     write_text(paths["design.json"], json.dumps(designs, indent=2))
     done("design.json")
-    if figures:
-        paths.update(plots.finish_figures(figs, done))
+    for started in figs:
+        paths.update(plots.finish_figures(started, done))
     return paths
 
 
-def _figure_jobs(res: StudyResult, out: Path, basis: DesignBasis, rows: list[dict], style: str,
-                 costly_first: bool) -> list[tuple]:
-    """The figures' jobs (plots.start_figures): trajectories, metrics, stability; costly_first: the trajectory
-    figures with the most panels first, then the stability figure (for workers taking jobs in turn)."""
+def _trajectory_jobs(res: StudyResult, out: Path, style: str, costly_first: bool) -> list[tuple]:
+    """plots.trajectory_jobs; costly_first: the figures with the most panels first (for workers taking jobs in
+    turn)."""
+    jobs = plots.trajectory_jobs(res, out, style=style)
+    if costly_first:
+        jobs.sort(key=lambda j: -len(j[4]) * len(j[5]))  # designs x conditions
+    return jobs
+
+
+def _other_figure_jobs(res: StudyResult, out: Path, basis: DesignBasis, rows: list[dict], style: str) -> list[tuple]:
+    """The stability figure's job, then the metrics figures' (plots.start_figures)."""
     from . import stability
 
-    traj = plots.trajectory_jobs(res, out, style=style)
-    if costly_first:
-        traj.sort(key=lambda j: -len(j[4]) * len(j[5]))  # designs x conditions
-    stab = (stability.stability_figure, res.designs(), basis, sorted({g.timing.Tu_s for g in res.groups}), rows, out)
-    metrics = plots.metrics_jobs(res, out, paper_medians(), style=style)
-    return traj + [stab] + metrics if costly_first else traj + metrics + [stab]
+    Tus = sorted({g.timing.Tu_s for g in res.groups})
+    return [(stability.stability_figure, res.designs(), basis, Tus, rows, out)] + plots.metrics_jobs(
+        res, out, paper_medians(), style=style)
