@@ -382,7 +382,7 @@ def traced_lanes(traces, n: int) -> np.ndarray:
 def _bench_args(plan: SessionPlan, scenario: Scenario, bench, n: int) -> tuple:
     """(BM, kernel_bench.bench_plan) for run_lanes' bench (no rows if None) and the bench dict's names."""
     if bench is None:
-        return _kbench.no_bench(plan.n_ticks), ()
+        return _kbench.no_bench(), ()
     bp = _kbench.bench_plan(plan.t, plan.y_sp, *bench, mtrue=scenario.metric_signal == "true")
     names = _kbench.bench_names(len(bench[2]))
     return (np.empty((n, len(names))), bp), names

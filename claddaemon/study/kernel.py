@@ -194,7 +194,7 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     T = ysp.shape[0]
     m = T - kw0
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
-    bs = bench_scratch(bplan, T, M.shape[0] > 0)  # the benchmark metrics' (BM: kernel_bench.block_bench)
+    bs = bench_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (kernel_bench)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -339,7 +339,7 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     m = T - kw0
     nsp = FF.shape[0]
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
-    bs = bench_scratch(bplan, T, M.shape[0] > 0)  # the benchmark metrics' (BM: kernel_bench.block_bench)
+    bs = bench_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (kernel_bench)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))

@@ -203,20 +203,22 @@ def bench_plan(t, y_sp, induction_end_min: float, falling: bool, disturbances=()
     return TH, IV, D, AB, t, np.ascontiguousarray(thc), FV
 
 
-def no_bench(T: int) -> tuple:
-    """(BM, plan) for a loop that computes no benchmark metrics: no rows, and a plan of the same types."""
-    return np.empty((0, len(BENCH_COLS))), bench_plan(np.arange(T, dtype=float), np.ones(T), 0.0, True)
+def no_bench() -> tuple:
+    """(BM, plan) for a loop that computes no benchmark metrics: no rows, and an empty plan of the same types."""
+    return np.empty((0, len(BENCH_COLS))), bench_plan(np.zeros(0), np.zeros(0), 0.0, True)
 
 
 @njit(cache=True, nogil=True)
-def bench_scratch(plan, T, keep):
+def bench_scratch(plan, T, keep, want, ms):
     """block_bench's buffers for a loop of T ticks: (the band window's _metrics_scratch, its metrics (LB, 8), the
-    accumulators per lane (8, LB), copies of a block's marker and rate (ticks, LB) if keep (the loop's own metrics follow))."""
+    accumulators per lane (8, LB), copies of a block's marker and rate (ticks, LB) if keep (the loop's own metrics
+    follow)).  want False (BM without rows): nothing allocated but the small buffers, ms (a _metrics_scratch the loop
+    has anyway) stands in for the band window's."""
     TH, IV, D, AB, t, thc, FV = plan
     m = T - IV[0]
-    c = T if keep else 0
-    return (_metrics_scratch(m if m > 0 else 0, thc), np.empty((LB, 8)), np.empty((8, LB)), np.empty((c, LB)),
-            np.empty((c, LB)))
+    c = T if keep and want else 0
+    return (_metrics_scratch(m if m > 0 else 0, thc) if want else ms, np.empty((LB, 8)), np.empty((8, LB)),
+            np.empty((c, LB)), np.empty((c, LB)))
 
 
 @njit(cache=True, nogil=True)

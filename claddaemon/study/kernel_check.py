@@ -50,7 +50,7 @@ def bench_metrics(Y, U, plan):
     kernel_bench.bench_plan, in blocks of LB lanes as the loops run them: (n, columns) (tests and benchmarks)."""
     T, n = Y.shape
     BM = np.empty((n, 13 + 4 * plan[1][3]))
-    bs = bench_scratch(plan, T, False)
+    bs = bench_scratch(plan, T, False, True, _metrics_scratch(0, plan[5]))
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     for b0 in range(0, n, LB):

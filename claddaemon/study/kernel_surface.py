@@ -32,6 +32,7 @@ import numpy as np
 
 from .kernel import LB, njit
 from .kernel_bench import bench_scratch, block_bench
+from .kernel_metrics import _metrics_scratch
 from .kernel_laws import apply_jumps, engage, lqg_tick, pid_tick
 
 
@@ -241,7 +242,7 @@ def pid_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
-    bs = bench_scratch(bplan, T, False)
+    bs = bench_scratch(bplan, T, False, BM.shape[0] > 0, _metrics_scratch(0, bplan[5]))
     ym = np.zeros(LB)
     yt = np.zeros(LB)
     u = np.zeros(LB)
@@ -298,7 +299,7 @@ def lqg_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
-    bs = bench_scratch(bplan, T, False)
+    bs = bench_scratch(bplan, T, False, BM.shape[0] > 0, _metrics_scratch(0, bplan[5]))
     H = np.zeros((4, LB))
     ym = np.zeros(LB)
     yt = np.zeros(LB)

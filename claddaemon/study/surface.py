@@ -113,7 +113,7 @@ def simulate(plan, pats, pat, z, nscale, u_max, u_ind, groups, designs, stored, 
     Y, U = np.empty((stored.size, T)), np.empty((stored.size, T))
     YT = np.empty((stored.size if want_yt else 0, T))
     setting = KernelSetting(tm.Tu, ysp)
-    BM, bplan = bench if bench is not None else no_bench(T)
+    BM, bplan = bench if bench is not None else no_bench()
     sim_s = sim_c = 0.0
     for gi, (ctrl, sl) in enumerate(groups):
         idx = np.arange(n)[sl]
