@@ -220,9 +220,12 @@ def _cfg(duration, **controller):
 
 
 def test_daemon_session_equals_the_study_to_the_solver_tolerance():
-    code, s = asyncio.run(run_session(_cfg(150.0), sim=True, quiet=True))
+    # budget_ms 1e3 on both sides: this compares the daemon's trajectory with the study's; with the default 10 ms a
+    # tick whose solve a loaded machine (or a first call) makes cost more CPU stops early on one side only (the
+    # clean-clone CI at 01eea17 saw nmpc's bias differ by 5e-6 relative); tests/test_mpc.py tests the budget itself
+    code, s = asyncio.run(run_session(_cfg(150.0, budget_ms=1e3), sim=True, quiet=True))
     assert code == 0 and s["ticks"] == 1800 and s["controller"] == "mpc" and not s["alarms"]
-    ref = run_lanes([Lane(NOMINAL, ControllerDesign("mpc"), 1e-6)], PAPER.replace(duration_min=150.0),
+    ref = run_lanes([Lane(NOMINAL, ControllerDesign("mpc", budget_ms=1e3), 1e-6)], PAPER.replace(duration_min=150.0),
                     Timing(5.0, None, 1e-6), seed=0)
     for k in ("inacc", "bias", "uavg"):
         assert s[k] == pytest.approx(float(ref.metrics[k][0]), rel=1e-6, abs=1e-9), k

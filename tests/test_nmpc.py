@@ -134,9 +134,12 @@ def _cfg(duration, **controller):
 
 @pytest.mark.parametrize("observer", ("disturbance", "mhe"))
 def test_daemon_session_equals_the_study_to_the_solver_tolerance(observer):
-    code, s = asyncio.run(run_session(_cfg(90.0, observer=observer), sim=True, quiet=True))
+    # budget_ms 1e3 on both sides: this compares the daemon's trajectory with the study's; with the default 10 ms a
+    # tick whose solve a loaded machine (or a first call) makes cost more CPU stops early on one side only (the
+    # clean-clone CI at 01eea17 saw nmpc's bias differ by 5e-6 relative); tests/test_mpc.py tests the budget itself
+    code, s = asyncio.run(run_session(_cfg(90.0, observer=observer, budget_ms=1e3), sim=True, quiet=True))
     assert code == 0 and s["ticks"] == 1080 and s["controller"] == "nmpc" and not s["alarms"]
-    ref = run_lanes([Lane(NOMINAL, ControllerDesign("nmpc", observer=observer), 1e-6)],
+    ref = run_lanes([Lane(NOMINAL, ControllerDesign("nmpc", observer=observer, budget_ms=1e3), 1e-6)],
                     PAPER.replace(duration_min=90.0), Timing(5.0, None, 1e-6), seed=0)
     for k in ("inacc", "bias", "uavg"):
         assert s[k] == pytest.approx(float(ref.metrics[k][0]), rel=1e-6, abs=1e-9), k
@@ -203,19 +206,22 @@ def test_bis_marker_falling_with_the_drug(tmp_path, kind):
     from claddaemon.model import ModelSpec
     from claddaemon.scenario import load_scenario
 
-    code, s = asyncio.run(run_session(_bis_cfg(tmp_path, kind), sim=True, quiet=True))
+    # budget_ms 1e3 on both sides: this compares the daemon's trajectory with the study's; with the default 10 ms a
+    # tick whose solve a loaded machine (or a first call) makes cost more CPU stops early on one side only (the
+    # clean-clone CI at 01eea17 saw nmpc's bias differ by 5e-6 relative); tests/test_mpc.py tests the budget itself
+    code, s = asyncio.run(run_session(_bis_cfg(tmp_path, kind, budget_ms=1e3), sim=True, quiet=True))
     assert code == 0 and not s["alarms"]
     _, pid = asyncio.run(run_session(_bis_cfg(tmp_path, "pid"), sim=True, quiet=True))
     assert s["inacc"] < pid["inacc"] and abs(s["bias"]) < 2.0  # measured mpc 1.47 / nmpc 1.15 against PID 2.71 %
-    a = _ticks(_bis_cfg(tmp_path, kind))
+    a = _ticks(_bis_cfg(tmp_path, kind, budget_ms=1e3))
     assert np.all((a["u"] >= 0) & (a["u"] <= 79.5 + 1e-9))
     spec = ModelSpec("eleveld", "minto", "bis-bouillon")
     sc = load_scenario(tmp_path / "bis.toml")
-    ref = run_lanes([Lane(NOMINAL.with_model(spec), ControllerDesign(kind), 1e-2)], sc, Timing(5.0, None, 1e-2),
+    ref = run_lanes([Lane(NOMINAL.with_model(spec), ControllerDesign(kind, budget_ms=1e3), 1e-2)], sc, Timing(5.0, None, 1e-2),
                     seed=0, basis=model_basis(spec, sc, noise_model=sc.noise_model), engine="numpy")
     for k in ("inacc", "bias", "uavg"):
         assert s[k] == pytest.approx(float(ref.metrics[k][0]), rel=1e-6, abs=1e-9), k
-    cfg_b = _bis_cfg(tmp_path, kind, y_min=47.0)
+    cfg_b = _bis_cfg(tmp_path, kind, budget_ms=1e3, y_min=47.0)
     code, sb = asyncio.run(run_session(cfg_b, sim=True, quiet=True))
     b = _ticks(cfg_b)
     after = a["t_min"] > 30  # set point 45: the bound (47, soft) keeps the marker above the free run's
