@@ -169,3 +169,54 @@ def test_bin_edges_are_the_floats_of_the_key_ranges():
     fast = np.array([[kernel_metrics._lo_edge(q), kernel_metrics._hi_edge(q)] for q in s])
     assert np.array_equal(ends.view(np.uint64), fast.view(np.uint64))  # bit for bit, -0.0 and the infinities too
     assert fast[0, 0] == -np.inf and fast[-1, 1] == np.inf and (fast[1:, 0] > fast[:-1, 1]).sum() == s.size - 2  # (-0, +0)
+
+
+def _folded_hist(x):
+    """x's _signed_bin histogram with its upper half folded to |x|'s, as _block_medians hands it to _dev_bracket."""
+    nq = kernel_metrics._NQ
+    hs = np.bincount([kernel_metrics._signed_bin(b, kernel_metrics._QLO) for b in x.view(np.uint64)], minlength=2 * nq)
+    hs = hs.astype(np.int32)
+    hs[nq:] += hs[:nq][::-1].copy()
+    return hs
+
+
+@pytest.mark.parametrize("m", [600, 601])
+def test_dev_bracket_from_the_abs_median_bins_holds_the_deviation_median(m):
+    """The walk starts from c0 +- (alo - |c0|) (alo: |x|'s median bins' lower edge) or, when that is <= 0, from c0's
+    own bin; either way at most h - two deviations lie below lo and more than h at or below hi."""
+    rng = np.random.default_rng(m)
+    nq, h, two = kernel_metrics._NQ, m // 2, m % 2 == 0
+    starts = set()
+    for x in (rng.standard_normal(m) * 0.5 + 0.07, rng.standard_normal(m) * 0.3 - 1.5, np.abs(rng.standard_normal(m)),
+              np.full(m, 0.25), rng.integers(-3, 4, m).astype(float), 2.0 ** rng.integers(-20, 8, m) * rng.choice([-1.0, 1.0], m)):
+        c0 = np.median(x)
+        hs = _folded_hist(x)
+        q = kernel_metrics._bucket(hs[nq:], nq, h, two)[0]
+        alo = np.uint64(kernel_metrics._mag_range(q, q, kernel_metrics._QLO)[0]).view(np.float64)
+        assert (np.abs(x) < alo).sum() <= h - two
+        starts.add(alo > abs(c0))
+        d = np.abs(x - c0)
+        for a in (alo, 0.0):  # (0: the walk from c0's bin)
+            lo, hi = kernel_metrics._dev_bracket(hs, c0, h, two, a)
+            assert (d < lo).sum() <= h - two and (d <= hi).sum() > h and lo <= np.median(d) <= hi, (a, lo, hi)
+    assert starts == {True, False}  # both starts taken
+
+
+def test_bucket_scan_by_groups_finds_the_bins_of_the_kth():
+    """_bucket's group sums then bins: lo..hi the k-th's bin (and the (k-1)-th's nearest non-empty one below, if two),
+    below the count before lo, at group edges, with empty groups and a tail shorter than a group."""
+    rng = np.random.default_rng(5)
+    g = kernel_metrics._SCAN
+    for nbin in (g, 3 * g, 5 * g + 7, 1280):
+        for hist in (rng.integers(0, 3, nbin).astype(np.int32), np.where(rng.random(nbin) < 0.05, 4, 0).astype(np.int32)):
+            hist[0] += 1  # (not all empty)
+            cum = np.cumsum(hist)
+            for k in {0, int(cum[-1]) - 1, int(cum[min(g, nbin) - 1]), int(cum[min(g, nbin) - 1]) - 1, int(rng.integers(cum[-1]))} - {int(cum[-1])}:
+                for two in (False, True) if k > 0 else (False,):  # (two: k >= 1, the (k-1)-th exists)
+                    lo, hi, below = kernel_metrics._bucket(hist, nbin, k, two)
+                    assert hi == np.searchsorted(cum, k, side="right")  # the k-th's bin
+                    if two and cum[hi] - hist[hi] == k:  # the (k-1)-th: in the nearest non-empty bin below
+                        assert hist[lo] > 0 and not hist[lo + 1:hi].any()
+                    else:
+                        assert lo == hi
+                    assert below == cum[lo] - hist[lo]

@@ -292,6 +292,7 @@ _NQ = _NB << _MB  # bins of |x|; x has 2 _NQ; smaller |x| share the two bins nex
 # a collected bucket up to this size is quickselected (_select), a larger one radix-selected (_kth_prev); per median
 # of n uniform values, one process (11:25 UTC): n 96 0.23 vs 1.55 us, 250 0.70 vs 2.95, 500 0.90 vs 3.54, 1000 2.86 vs 5.33
 _SORT_MAX = 512
+_SCAN = 32  # bins per group in _bucket's scan
 
 
 def _qlo(top: float) -> int:
@@ -342,9 +343,17 @@ def _key_range(sa, sb, qlo):
 
 @njit(cache=True, nogil=True)
 def _bucket(hist, nbin, k, two):
-    """(lo, hi, below): bins lo..hi hold the k-th smallest (0-based) and, if two, the (k-1)-th; below: in bins < lo."""
-    c = b = 0
-    for b in range(nbin):
+    """(lo, hi, below): bins lo..hi hold the k-th smallest (0-based) and, if two, the (k-1)-th; below: in bins < lo.
+    The bins summed _SCAN at a time (a vector sum) up to the k-th's group, then one by one."""
+    c = g = 0
+    while g + _SCAN <= nbin:
+        s = hist[g:g + _SCAN].sum()
+        if c + s > k:
+            break
+        c += s
+        g += _SCAN
+    b = g
+    for b in range(g, nbin):
         if c + hist[b] > k:
             break
         c += hist[b]
@@ -456,17 +465,21 @@ def _hi_edge(s):
 
 
 @njit(cache=True, nogil=True)
-def _dev_bracket(hs, c0, h, two):
+def _dev_bracket(hs, c0, h, two, alo):
     """(lo, hi): at most h - two of the values x have |x - c0| < lo and more than h have it <= hi (c0 finite); x's
-    histogram hs (_signed_bin, upper half folded to |x|'s) taken bin by bin outward from c0's, the nearer side first."""
-    kk, s0, lo = h - 1 if two else h, _signed_bin(np.float64(c0).view(np.uint64), _QLO), 0.0
-    a, z = s0 - 1, s0 + 1  # bins a + 1..z - 1 are in, c values
-    c = hs[s0] - (hs[2 * _NQ - 1 - s0] if s0 >= _NQ else 0)
+    histogram hs (_signed_bin, upper half folded to |x|'s) taken bin by bin outward, the nearer side first, from the
+    bins of c0 +- lo0: alo >= 0 has at most h - two of the |x| below it (|x|'s median bins' lower edge), so by
+    |x - c0| >= |x| - |c0| so has lo0 = alo - |c0| (less 2^-40 of it for rounding; 0 if negative: from c0's bin)."""
+    kk, lo = h - 1 if two else h, max(0.0, (alo - abs(c0)) * (1.0 - 2.0 ** -40))
+    a = _signed_bin(np.float64(c0 - lo).view(np.uint64), _QLO) - 1  # bins a + 1..z - 1 are in, c values
+    z = _signed_bin(np.float64(c0 + lo).view(np.uint64), _QLO) + 1
+    u = max(a + 1, _NQ)  # bins u..z - 1 of the upper half hold |x|'s: less their mirror bins 2 _NQ - z..2 _NQ - 1 - u
+    c = hs[a + 1:max(min(z, _NQ), a + 1)].sum() + hs[u:max(z, u)].sum() - hs[min(2 * _NQ - z, _NQ):2 * _NQ - u].sum()
     dl = c0 - _hi_edge(a) if a >= 0 else math.inf  # every value outside is >= min(dl, dr) off (each side's
     dr = _lo_edge(z) - c0 if z < 2 * _NQ else math.inf  # recomputed only when that side moves)
     while True:
         if c <= kk:
-            lo = min(dl, dr)
+            lo = max(lo, min(dl, dr))
         if c > h:
             return lo, max(lo, c0 - _lo_edge(a + 1), _hi_edge(z - 1) - c0)
         if z >= 2 * _NQ or (a >= 0 and dl <= dr):
@@ -517,7 +530,7 @@ def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
         mdpe[b] = _pick(B[b * T:], C[0, b], K[0, b], two, rs, hist)
         R[0, b], R[1, b] = 0, _MAG
         if S[4, b] == 0.0 and abs(mdpe[b]) < math.inf:
-            lo, hi = _dev_bracket(H[b], mdpe[b], h, two)
+            lo, hi = _dev_bracket(H[b], mdpe[b], h, two, _float(np.int64(R[2, b])))
             R[0, b], R[1, b] = _bits(lo), _bits(hi) - _bits(lo)
     if not one:
         _collect(V, W, k0, nb, R, C, B, T, False, True)
