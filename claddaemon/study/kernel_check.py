@@ -26,6 +26,18 @@ def median_finite(a, rs, hist):
 
 
 @njit(nogil=True)
+def _load_block(Y, U, b0, YB, UB):
+    """Lanes b0.. of ticks-first traces Y, U (ticks, n) into a block's buffers YB, UB (ticks, LB), as the kernels
+    hold a block: the number of lanes loaded (<= LB)."""
+    nb = min(LB, Y.shape[1] - b0)
+    for k in range(Y.shape[0]):
+        for b in range(nb):
+            YB[k, b] = Y[k, b0 + b]
+            UB[k, b] = U[k, b0 + b]
+    return nb
+
+
+@njit(nogil=True)
 def fused_metrics(Y, U, ysp, k0, thc):
     """The kernels' fused metrics of ticks-first traces Y, U (ticks, n), in blocks of LB lanes as the kernels
     run them: (n, len(metrics.METRICS)) (tests and benchmarks; the kernels call _block_metrics)."""
@@ -35,11 +47,7 @@ def fused_metrics(Y, U, ysp, k0, thc):
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     for b0 in range(0, n, LB):
-        nb = min(LB, n - b0)
-        for k in range(T):
-            for b in range(nb):
-                YB[k, b] = Y[k, b0 + b]
-                UB[k, b] = U[k, b0 + b]
+        nb = _load_block(Y, U, b0, YB, UB)
         _block_metrics(YB, UB, nb, b0, ysp, k0, thc, M, ms)
     return M
 
@@ -54,10 +62,6 @@ def bench_metrics(Y, U, plan):
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     for b0 in range(0, n, LB):
-        nb = min(LB, n - b0)
-        for k in range(T):
-            for b in range(nb):
-                YB[k, b] = Y[k, b0 + b]
-                UB[k, b] = U[k, b0 + b]
+        nb = _load_block(Y, U, b0, YB, UB)
         block_bench(YB, YB, UB, nb, b0, BM, plan, bs)
     return BM
