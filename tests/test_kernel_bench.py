@@ -15,10 +15,11 @@ import pytest
 
 from claddaemon.control.design import DEFAULT_DESIGNS
 from claddaemon.metrics import benchmark_metrics
+from claddaemon.study import kernel, kernel_bench, kernel_check
 from claddaemon.study.benchmark import run_benchmark
 
-pytest.importorskip("numba")
-from claddaemon.study import kernel_bench, kernel_check  # noqa: E402
+pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed (a core dependency; the fused "
+                                                            "benchmark metrics exist only in its compiled loops)")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_benchmark import setup  # noqa: E402

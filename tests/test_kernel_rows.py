@@ -10,7 +10,8 @@ import pytest
 
 from claddaemon.study import kernel, kernel_metrics as km
 
-pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed (a core dependency; the row "
+                                                            "ops are LLVM IR compiled by it)")
 LB = km.LB
 
 

@@ -78,11 +78,11 @@ def test_the_figures_drawn_by_local_workers_are_those_drawn_in_one_process(tmp_p
     res = run_study(PATS[:4], [ControllerDesign("pid"), ControllerDesign("lqg", 1e13)], [5.0], [1e-6, 1e-4], SC,
                     basis=basis)
     here = write_outputs(res, tmp_path / "here", basis)
-    labels = []
+    labels, stages = [], []
 
     class Told:
-        def stage(self, *a):
-            pass
+        def stage(self, name, total):
+            stages.append((name, total))
 
         def step(self, name):
             labels.append(name)
@@ -93,6 +93,7 @@ def test_the_figures_drawn_by_local_workers_are_those_drawn_in_one_process(tmp_p
     figs = sorted(n for n in here if n.startswith("fig_"))
     assert figs == sorted(n for n in there if n.startswith("fig_")) == sorted(
         f"fig_{s}.{e}" for s in ("pid", "lqg", "metrics", "stability") for e in ("png", "svg"))
+    assert stages == [("write outputs", len(labels))]  # every output counted once, figures drawn elsewhere too
     assert sorted(lab for lab in labels if lab.startswith("fig_")) == sorted(
         f"fig_{s}.png + fig_{s}.svg" for s in ("pid", "lqg", "metrics", "stability"))
     same_svg = re.compile(r'(id|href|clip-path)="[^"]*"|<dc:date>[^<]*</dc:date>')  # per-process hash salt, date

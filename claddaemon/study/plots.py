@@ -497,7 +497,7 @@ def metrics_figure(res, out: Path, paper: dict | None = None, style="screen", do
     return draw_figures(metrics_jobs(res, out, paper, style), done)
 
 
-METRICS = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
+_BOX_METRICS = (("inacc", "inaccuracy: median |PE| (%, log)"), ("bias", "bias: median PE (%, symlog)"))
 
 
 def metrics_jobs(res, out: Path, paper: dict | None = None, style="screen") -> list[tuple]:
@@ -508,7 +508,7 @@ def metrics_jobs(res, out: Path, paper: dict | None = None, style="screen") -> l
     groups = {(g.timing.Tu_s, V): g for g in res.groups for _, V in group_configs(g)}
     designs = list(dict.fromkeys(d for c in by_cell.values() for d in c))
     boxes = {cond: {m: [(d, box_stats(np.asarray(groups[cond].metrics[m])[np.asarray(by_cell[cond][d])]))
-                        for d in designs if d in by_cell[cond]] for m, _ in METRICS} for cond in by_cell}
+                        for d in designs if d in by_cell[cond]] for m, _ in _BOX_METRICS} for cond in by_cell}
     return [(draw_metrics, out, st, cs, {c: boxes[c] for c in cs}, designs, paper, stem)
             for stem, cs in _figures_of(st, "fig_metrics", list(by_cell))]
 
@@ -528,7 +528,7 @@ def _metrics_figure(plt, st: FigureStyle, conds, boxes, designs, paper):
                              squeeze=False, sharey="row")
     shown_paper = thinned = False
     for ci, cond in enumerate(conds):
-        for ri, (m, label) in enumerate(METRICS):
+        for ri, (m, label) in enumerate(_BOX_METRICS):
             ax = axes[ri, ci]
             ds, stats = [d for d, _ in boxes[cond][m]], [b for _, b in boxes[cond][m]]
             ax.bxp(stats, widths=0.6, patch_artist=True,
