@@ -140,6 +140,8 @@ except ImportError:  # pragma: no cover - without numba the loops are not used
 BENCH_COLS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDPE", "MDAPE", "wobble", "divergence", "GS",
               "time_in_band_pct", "time_over_band_pct", "dose_over_band_mg")
 DIST_COLS = ("TTp_min", "NADIRp", "TTn_min", "NADIRn")
+DIST0, NDIST = len(BENCH_COLS), len(DIST_COLS)  # stimulus window i's columns: DIST0 + NDIST i + 0..NDIST-1
+_TTN = DIST_COLS.index("TTn_min")  # the off-window pair (TTn_min, NADIRn) from here
 _NTH = 10  # rows of bench_plan's thresholds
 
 
@@ -272,8 +274,8 @@ def _counts(Y, UB, nb, b0, BM, plan, F):
 
 @njit(cache=True, nogil=True)
 def _stimuli(Y, nb, b0, BM, plan, F):
-    """Each stimulus window's TTp_min, NADIRp, TTn_min, NADIRn (metrics.disturbance_metrics) into BM[ln, 13 + 4 i:]:
-    a forward pass over each window [a, b), one backward pass for every window's ticks from b on (the first hit
+    """Each stimulus window's TTp_min, NADIRp, TTn_min, NADIRn (metrics.disturbance_metrics) into BM[ln, DIST0 + NDIST i
+    + 0..3]: a forward pass over each window [a, b), one backward pass for every window's ticks from b on (the first hit
     after b as the least hit index, the extreme as a running one).  Mirrored as _induction (-y); np.min's NaN
     through a NaN count."""
     TH, IV, D, AB, t, thc, FV = plan
@@ -287,7 +289,7 @@ def _stimuli(Y, nb, b0, BM, plan, F):
             nan[b] = 0.0
         for k in range(D[i, 0], D[i, 1]):
             _hit_row(Y, k, s, s * TH[8, k], F)
-        _record(BM, nb, b0, 13 + 4 * i, D[i, 1] > D[i, 0], s, t, AB[i, 0], hit, ex, nan)
+        _record(BM, nb, b0, DIST0 + NDIST * i, D[i, 1] > D[i, 0], s, t, AB[i, 0], hit, ex, nan)
     if nd == 0:
         return
     s = -1.0 if falling else 1.0  # from b: y back above the far edge (falling: y > 0.9 y_sp), NADIRn its maximum
@@ -298,12 +300,12 @@ def _stimuli(Y, nb, b0, BM, plan, F):
     for i in range(nd):
         k0 = min(k0, D[i, 2])
         if D[i, 2] == T:
-            _record(BM, nb, b0, 15 + 4 * i, False, s, t, AB[i, 1], hit, ex, nan)
+            _record(BM, nb, b0, DIST0 + NDIST * i + _TTN, False, s, t, AB[i, 1], hit, ex, nan)
     for k in range(T - 1, k0 - 1, -1):
         _hit_row(Y, k, s, s * TH[9, k], F)
         for i in range(nd):
             if D[i, 2] == k:
-                _record(BM, nb, b0, 15 + 4 * i, True, s, t, AB[i, 1], hit, ex, nan)
+                _record(BM, nb, b0, DIST0 + NDIST * i + _TTN, True, s, t, AB[i, 1], hit, ex, nan)
 
 
 @njit(cache=True, inline="always")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, _pick, njit
-from claddaemon.study.kernel_bench import bench_scratch, block_bench
+from claddaemon.study.kernel_bench import DIST0, NDIST, bench_scratch, block_bench
 
 
 @njit(nogil=True)
@@ -57,7 +57,7 @@ def bench_metrics(Y, U, plan):
     """The kernels' fused benchmark metrics (kernel_bench.block_bench) of ticks-first traces Y, U (ticks, n) and a
     kernel_bench.bench_plan, in blocks of LB lanes as the loops run them: (n, columns) (tests and benchmarks)."""
     T, n = Y.shape
-    BM = np.empty((n, 13 + 4 * plan[1][3]))
+    BM = np.empty((n, DIST0 + NDIST * plan[1][3]))
     bs = bench_scratch(plan, T, False, True, _metrics_scratch(0, plan[5]))
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
