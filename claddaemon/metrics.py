@@ -113,6 +113,21 @@ BENCH_METRICS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDPE", "M
 OVERDOSE_METRICS = ("time_over_band_pct", "dose_over_band_mg")
 
 
+def band_edges(y_sp, falling: bool = True) -> dict[str, np.ndarray]:
+    """The thresholds the benchmark metrics compare a marker with, for a set point y_sp (scalar or array), each
+    stated only here (the compiled loops' plan, study/kernel_bench.bench_plan, takes them from this):
+    near10 TT's near edge (falling: y_sp + 0.1 y_sp, y below it); lo10, hi10 and lo20, hi20 ST10's and ST20's open
+    bands, y_sp -/+ 0.1 y_sp and 0.2 y_sp; band20 time in band's half-width, 0.2 y_sp + 1e-12 |y_sp| (|y - y_sp| <=
+    it); far20 the overdose edge (falling: 0.8 y_sp, y below it); back_on TTp's edge (falling: 1.1 y_sp, y below),
+    back_off TTn's (falling: 0.9 y_sp, y above).  A rising marker's are the mirror images."""
+    sp = np.asarray(y_sp, dtype=float)
+    h10, h20 = 0.1 * sp, 0.2 * sp
+    s = 1.0 if falling else -1.0
+    return {"near10": sp + h10 if falling else sp - h10, "lo10": sp - h10, "hi10": sp + h10, "lo20": sp - h20,
+            "hi20": sp + h20, "band20": 0.2 * sp + 1e-12 * np.abs(sp), "far20": sp * (0.8 if falling else 1.2),
+            "back_on": sp * (1 + s * 0.1), "back_off": sp * (1 - s * 0.1)}
+
+
 def _rows(y) -> np.ndarray:
     y = np.asarray(y, dtype=float)
     return y[None, :] if y.ndim == 1 else y
@@ -157,18 +172,17 @@ def induction_metrics(t, y, y_sp, falling: bool = True) -> dict[str, np.ndarray]
     nadir is the minimum and the near edge is y_sp + h10; for a rising one the mirror image.
     """
     y = _rows(y)
-    sp = np.asarray(y_sp, dtype=float)
-    h10, h20 = 0.1 * sp, 0.2 * sp
+    e = band_edges(y_sp, falling)
     if falling:
-        tt = first_time(t, y < sp + h10)
+        tt = first_time(t, y < e["near10"])
         nadir = _nan_extreme(y, np.nanmin)
-        us = np.maximum(0.0, np.min(sp - h10) - nadir)
+        us = np.maximum(0.0, np.min(e["lo10"]) - nadir)
     else:
-        tt = first_time(t, y > sp - h10)
+        tt = first_time(t, y > e["near10"])
         nadir = _nan_extreme(y, np.nanmax)
-        us = np.maximum(0.0, nadir - np.max(sp + h10))
-    return {"TT_min": tt, "BIS_NADIR": nadir, "ST10_min": settling_time(t, y, sp - h10, sp + h10),
-            "ST20_min": settling_time(t, y, sp - h20, sp + h20), "US": us}
+        us = np.maximum(0.0, nadir - np.max(e["hi10"]))
+    return {"TT_min": tt, "BIS_NADIR": nadir, "ST10_min": settling_time(t, y, e["lo10"], e["hi10"]),
+            "ST20_min": settling_time(t, y, e["lo20"], e["hi20"]), "US": us}
 
 
 def disturbance_metrics(t, y, y_sp, a: float, b: float, falling: bool = True) -> dict[str, np.ndarray]:
@@ -181,14 +195,15 @@ def disturbance_metrics(t, y, y_sp, a: float, b: float, falling: bool = True) ->
     on = (t >= a) & (t < b)
     off = t >= b
     s = 1.0 if falling else -1.0
+    e = band_edges(sp, falling)
     nan = np.full(y.shape[0], np.nan)
     yp, yn = y[:, on], y[:, off]
     out = {"TTp_min": nan.copy(), "NADIRp": nan.copy(), "TTn_min": nan.copy(), "NADIRn": nan.copy()}
     if yp.shape[1]:
-        out["TTp_min"] = first_time(t[on], s * yp < s * (sp[on] * (1 + s * 0.1))) - a
+        out["TTp_min"] = first_time(t[on], s * yp < s * e["back_on"][on]) - a
         out["NADIRp"] = yp.min(axis=1) if falling else yp.max(axis=1)
     if yn.shape[1]:
-        out["TTn_min"] = first_time(t[off], s * yn > s * (sp[off] * (1 - s * 0.1))) - b
+        out["TTn_min"] = first_time(t[off], s * yn > s * e["back_off"][off]) - b
         out["NADIRn"] = yn.max(axis=1) if falling else yn.min(axis=1)
     return out
 
@@ -201,7 +216,7 @@ def band_metrics(t, y, y_sp, u, window) -> dict[str, np.ndarray]:
     w = np.asarray(window, dtype=bool)
     sp = np.broadcast_to(np.asarray(y_sp, dtype=float), np.shape(t))
     m = lane_metrics(t, y, sp, u, w)
-    inb = np.abs(y[:, w] - sp[w]) <= 0.2 * sp[w] + 1e-12 * np.abs(sp[w])
+    inb = np.abs(y[:, w] - sp[w]) <= band_edges(sp[w])["band20"]
     tib = 100.0 * inb.mean(axis=1) if w.any() else np.full(y.shape[0], np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
         gs = np.where(tib > 0, (m["mdape"] + m["wobble"]) / tib, np.where(np.isnan(tib), np.nan, np.inf))
@@ -218,7 +233,7 @@ def overdose_metrics(t, y, y_sp, u, window, falling: bool = True) -> dict[str, n
     t = np.asarray(t, dtype=float)
     w = np.asarray(window, dtype=bool)
     sp = np.broadcast_to(np.asarray(y_sp, dtype=float), t.shape)
-    edge = sp * (0.8 if falling else 1.2)
+    edge = band_edges(sp, falling)["far20"]
     deep = (y < edge) if falling else (y > edge)
     deep &= w
     dt = float(t[1] - t[0]) if t.size > 1 else 0.0

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from claddaemon.control.design import DEFAULT_DESIGNS
+from claddaemon import metrics
 from claddaemon.metrics import benchmark_metrics
 from claddaemon.study import kernel, kernel_bench, kernel_check
 from claddaemon.study.benchmark import run_benchmark
@@ -92,6 +93,30 @@ def _both(model, n, sc=None, **kw):
     # fused, only the kept patients' traces leave the loops: the same traces
     assert np.array_equal(got.Y, ref.Y) and np.array_equal(got.U, ref.U) and got.Y.shape[1] == min(n, 2)
     return got, ref, sc
+
+
+def test_the_thresholds_are_stated_once_a_changed_band_reaches_both_paths(monkeypatch):
+    """metrics.band_edges is the one statement of the thresholds: with every band widened by half (and the 1e-12 of
+    time in band made 1e-3), the fused metrics still equal the numpy ones, and both have moved."""
+    rng = np.random.default_rng(3)
+    T, n = 360, 20
+    t = np.arange(T) * 5.0 / 60.0
+    sp = np.full(T, 50.0)
+    y = 97.0 - 50.0 * (1.0 - np.exp(-t / 2.0)) + 4.0 * rng.standard_normal((n, T))
+    u = rng.uniform(0.0, 10.0, (n, T))
+    spec = (10.0, True, ((12.0, 18.0),), 2.0)
+    before = benchmark_metrics(t, y, sp, u, *spec)
+    band_edges = metrics.band_edges
+
+    def wider(y_sp, falling=True):
+        e, s = band_edges(y_sp, falling), np.asarray(y_sp, dtype=float)
+        return {k: s + 1.5 * (v - s) if k != "band20" else 1.5 * v + 1e-3 * np.abs(s) for k, v in e.items()}
+
+    monkeypatch.setattr(metrics, "band_edges", wider)
+    want = benchmark_metrics(t, y, sp, u, *spec)
+    assert_same(_fused(t, y, sp, u, *spec), want, "wider bands")
+    for k in ("TT_min", "ST10_min", "time_in_band_pct", "time_over_band_pct", "d0_TTp_min"):
+        assert not np.array_equal(want[k], before[k], equal_nan=True), k
 
 
 @pytest.mark.parametrize("study_metrics, signal", [(False, "measured"), (True, "measured"), (False, "true")])

@@ -11,8 +11,8 @@ The same definitions as metrics.py, which stays the reference (the numpy engine,
   (|y - y_sp| <= 0.2 y_sp + 1e-12 |y_sp|) and GS;
 * the overdose metrics over the closed loop (ticks kc..), and each stimulus window's TTp/NADIRp/TTn/NADIRn.
 
-Every threshold is computed once per plan by bench_plan with metrics.py's own numpy expressions, and the
-kernel compares y with it, so that the counts, first times, extremes and medians are bitwise those of
+Every threshold is computed once per plan by bench_plan with metrics.band_edges (the one statement of each), and
+the kernel compares y with it, so that the counts, first times, extremes and medians are bitwise those of
 metrics.py.  Two are sums in a different order (tick order here; pairwise or einsum in numpy):
 divergence and dose_over_band_mg, within 1e-12 relative (tests/test_kernel_bench.py).
 """
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from claddaemon import metrics
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, njit
 
 try:  # the per-row work as one vector of the LB lanes, in LLVM IR (as kernel_metrics' row ops: numba's own loops over
@@ -142,7 +143,8 @@ BENCH_COLS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDPE", "MDAP
 DIST_COLS = ("TTp_min", "NADIRp", "TTn_min", "NADIRn")
 DIST0, NDIST = len(BENCH_COLS), len(DIST_COLS)  # stimulus window i's columns: DIST0 + NDIST i + 0..NDIST-1
 _TTN = DIST_COLS.index("TTn_min")  # the off-window pair (TTn_min, NADIRn) from here
-_NTH = 10  # rows of bench_plan's thresholds
+#: bench_plan's threshold rows TH[0..9] (metrics.band_edges' names; y_sp: the set point itself)
+_TH_ROWS = ("near10", "lo10", "hi10", "lo20", "hi20", "y_sp", "band20", "far20", "back_on", "back_off")
 
 
 def bench_names(nd: int) -> tuple[str, ...]:
@@ -174,19 +176,13 @@ def bench_plan(t, y_sp, induction_end_min: float, falling: bool, disturbances=()
     sp = np.broadcast_to(np.asarray(y_sp, dtype=float), t.shape)
     ki = _suffix(~(t < induction_end_min), "band")  # induction: ticks 0..ki-1
     kc = _suffix(t >= closed_from_min, "closed-loop")
-    h10, h20 = 0.1 * sp, 0.2 * sp  # the expressions of metrics.induction_metrics, band_metrics, ...
-    s = 1.0 if falling else -1.0
-    TH = np.empty((_NTH, T))
-    TH[0] = sp + h10 if falling else sp - h10  # TT: y past the near edge
-    TH[1], TH[2], TH[3], TH[4] = sp - h10, sp + h10, sp - h20, sp + h20
-    TH[5] = sp
-    TH[6] = 0.2 * sp + 1e-12 * np.abs(sp)
-    TH[7] = sp * (0.8 if falling else 1.2)
-    TH[8] = sp * (1 + s * 0.1)
-    TH[9] = sp * (1 - s * 0.1)
+    e = dict(metrics.band_edges(sp, falling), y_sp=sp)  # the thresholds of metrics.induction_metrics, band_metrics, ...
+    TH = np.empty((len(_TH_ROWS), T))
+    for r, k in enumerate(_TH_ROWS):
+        TH[r] = e[k]
     us_ref = np.nan
     if ki:
-        us_ref = float(np.min(sp[:ki] - h10[:ki]) if falling else np.max(sp[:ki] + h10[:ki]))
+        us_ref = float(np.min(e["lo10"][:ki]) if falling else np.max(e["hi10"][:ki]))
     nd = len(disturbances)
     D = np.zeros((nd, 3), dtype=np.int64)
     AB = np.zeros((nd, 2))
