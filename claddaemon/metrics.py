@@ -169,9 +169,12 @@ def induction_metrics(t, y, y_sp, falling: bool = True) -> dict[str, np.ndarray]
     """TT_min, BIS_NADIR, ST10_min, ST20_min, US over the ticks given (the induction window).
 
     t (ticks,) min; y (n, ticks) or (ticks,); y_sp scalar or (ticks,).  For a falling marker the
-    nadir is the minimum and the near edge is y_sp + h10; for a rising one the mirror image.
+    nadir is the minimum and the near edge is y_sp + h10; for a rising one the mirror image.  No ticks (an
+    induction window ending at or before the first tick): NaN for all five, as in the compiled loops.
     """
     y = _rows(y)
+    if y.shape[1] == 0:  # no crossing, extreme or settling to measure (argmax and min of nothing would raise)
+        return {k: np.full(y.shape[0], np.nan) for k in ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US")}
     e = band_edges(y_sp, falling)
     if falling:
         tt = first_time(t, y < e["near10"])

@@ -122,6 +122,25 @@ def test_an_induction_only_protocol_has_nan_maintenance_metrics_and_no_numpy_war
     assert m["MDAPE"][0] == 0.0 and m["time_in_band_pct"][0] == 100.0 and np.isnan(m["divergence"][0])
 
 
+def test_an_empty_induction_window_gives_nan_induction_metrics_without_warnings():
+    """induction_end_min at or before the first tick: TT, the nadir, ST10, ST20 and US are NaN (no ticks to
+    measure; the compiled loops give the same, test_kernel_bench), the band metrics numbers."""
+    import warnings
+
+    t = np.arange(0, 20 * 60) / 60.0
+    y = np.interp(t, [0, 2, 3, 20], [98, 44, 50, 50])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for falling in (True, False):
+            m = benchmark_metrics(t, np.vstack([y, y]), 50.0, np.ones((2, t.size)), induction_end_min=0.0,
+                                  falling=falling)
+            for k in ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US"):
+                assert m[k].shape == (2,) and np.isnan(m[k]).all(), (k, m[k])
+            assert np.isfinite(m["MDAPE"]).all()
+        m = induction_metrics(t[:0], y[:0], 50.0)
+    assert all(v.shape == (1,) and np.isnan(v).all() for v in m.values())
+
+
 def test_daemon_summary_benchmark_equals_the_metrics_of_the_study_traces():
     """The daemon's summary['benchmark'] is the metric set of the session's trace: a lock-step
     session equals a study lane (test_daemon), so its benchmark block equals benchmark_metrics on

@@ -72,7 +72,8 @@ def test_fused_equals_benchmark_metrics_on_traces_with_nan_constant_and_empty_wi
     y[12, :6] = np.inf  # the whole of the 0.5-min induction window below: no finite value, a NaN nadir
     u = rng.uniform(0.0, 10.0, (n, T))
     stimuli = ((12.0, 18.0), (30.0, 35.0), (59.0, 70.0), (80.0, 90.0))  # the last two: past the end
-    for spec in ((10.0, falling, stimuli, 3.0), (10.0, falling, (), 0.0), (0.5, falling, stimuli[:1], 59.99)):
+    for spec in ((10.0, falling, stimuli, 3.0), (10.0, falling, (), 0.0), (0.5, falling, stimuli[:1], 59.99),
+                 (0.0, falling, stimuli[:1], 0.0)):  # the last: no induction window, NaN on both paths
         assert_same(_fused(t, y, sp, u, *spec), benchmark_metrics(t, y, sp, u, *spec), str(spec))
     with warnings.catch_warnings():  # the band window empty (TIVA's 10-min induction): NaN, no numpy warnings
         warnings.simplefilter("error")
