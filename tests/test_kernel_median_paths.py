@@ -212,10 +212,10 @@ def test_bucket_scan_by_groups_finds_the_bins_of_the_kth():
             hist[0] += 1  # (not all empty)
             cum = np.cumsum(hist)
             for k in {0, int(cum[-1]) - 1, int(cum[min(g, nbin) - 1]), int(cum[min(g, nbin) - 1]) - 1, int(rng.integers(cum[-1]))} - {int(cum[-1])}:
-                for two in (False, True) if k > 0 else (False,):  # (two: k >= 1, the (k-1)-th exists)
+                for two in (False, True):  # (k = 0 and two, no (k-1)-th: the k-th's bin alone, never below bin 0)
                     lo, hi, below = kernel_metrics._bucket(hist, nbin, k, two)
                     assert hi == np.searchsorted(cum, k, side="right")  # the k-th's bin
-                    if two and cum[hi] - hist[hi] == k:  # the (k-1)-th: in the nearest non-empty bin below
+                    if two and k > 0 and cum[hi] - hist[hi] == k:  # the (k-1)-th: in the nearest non-empty bin below
                         assert hist[lo] > 0 and not hist[lo + 1:hi].any()
                     else:
                         assert lo == hi

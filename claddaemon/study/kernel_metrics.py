@@ -358,7 +358,7 @@ def _bucket(hist, nbin, k, two):
             break
         c += hist[b]
     lo, below = b, c
-    if two and k == c:  # the (k-1)-th is the largest of the nearest non-empty bin below
+    if two and 0 < k == c:  # the (k-1)-th is the largest of the nearest non-empty bin below (k = 0: none, lo = hi)
         lo = b - 1
         while hist[lo] == 0:
             lo -= 1
