@@ -45,9 +45,15 @@ def test_benchmark_metrics_equal_a_recomputation_from_each_sessions_trace(engine
         assert "d0_TTp_min" in res.metrics and sc.stimulus_windows() == ((12.0, 18.0),)
 
 
-def test_cli_writes_the_outputs_with_the_issues_column_names(tmp_path):
+def test_cli_writes_the_outputs_with_the_issues_column_names(tmp_path, monkeypatch):
+    """The outputs and their columns; each figure's crop measured once for its PNG and SVG (plots.lay_out), not by
+    each format's savefig."""
+    from matplotlib.figure import Figure
+
     from claddaemon.study.cli import main
 
+    crops, tightbbox = [], Figure.get_tightbbox
+    monkeypatch.setattr(Figure, "get_tightbbox", lambda fig, *a, **k: crops.append(fig) or tightbbox(fig, *a, **k))
     row = tmp_path / "row.json"
     row.write_text('{"name": "a peer (n = 3)", "metrics": {"TT_min": {"mean": 1.5, "sd": 0.25, "min": 1, "max": 2}}}')
     code = main(["benchmark", "--out", str(tmp_path), "--n", "8", "--design", "pid", "--design", "lqg",
@@ -70,6 +76,7 @@ def test_cli_writes_the_outputs_with_the_issues_column_names(tmp_path):
     assert "| a peer (n = 3) | 1.50 +/- 0.25 [1.00, 2.00] |" in md
     for f in ("fig_bands.png", "fig_bands.svg", "fig_metrics.png", "fig_metrics.svg"):
         assert (tmp_path / f).stat().st_size > 1000, f
+    assert len(crops) == len(set(map(id, crops))) == 2, len(crops)
 
 
 def test_cli_refuses_bad_flags_by_name(tmp_path, capsys):

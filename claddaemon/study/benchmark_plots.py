@@ -1,6 +1,6 @@
 """The benchmark's figures: marker and rate bands over time per design with the stimulation profile
 marked (fig_bands), and the distribution of each metric per design (fig_metrics).  PNG + SVG,
-through study/plots.py's figure style and saving."""
+through study/plots.py's figure style, layout and saving (plots.lay_out: one crop for both formats)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import _pyplot, _save, design_label
+from .plots import _pyplot, _saved, design_label, lay_out
 
 BOX_METRICS = ("TT_min", "BIS_NADIR", "ST10_min", "ST20_min", "US", "MDAPE", "wobble", "GS", "time_in_band_pct")
 
@@ -56,10 +56,8 @@ def band_figure(res, out: Path) -> dict[str, Path]:
     axes[0, 0].legend(loc="best", fontsize=7)
     fig.suptitle(f"benchmark: {len(res.patients)} patients, profile {res.scenario.disturbance_profile or 'none'}, "
                  f"monitor {res.scenario.monitor} (bands over the first {res.Y.shape[1]} patients)", fontsize=9)
-    fig.tight_layout()
-    paths = _save(fig, out, "fig_bands")
-    plt.close(fig)
-    return paths
+    lay_out(fig, rect=(0, 0, 1, 1))  # tight_layout and the crop, measured once for the PNG and the SVG
+    return _saved(plt, fig, out, "fig_bands")
 
 
 def metric_figure(res, out: Path) -> dict[str, Path]:
@@ -85,7 +83,5 @@ def metric_figure(res, out: Path) -> dict[str, Path]:
     for ax in list(axes.flat)[len(names):]:
         ax.set_visible(False)
     fig.suptitle(f"benchmark metrics over {len(res.patients)} patients per design", fontsize=9)
-    fig.tight_layout()
-    paths = _save(fig, out, "fig_metrics")
-    plt.close(fig)
-    return paths
+    lay_out(fig, rect=(0, 0, 1, 1))
+    return _saved(plt, fig, out, "fig_metrics")
