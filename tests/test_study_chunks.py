@@ -70,9 +70,11 @@ def test_peak_memory_does_not_grow_with_the_cohort():
     small, big = _peak(16), _peak(160)  # 10x the lanes
     extra_lanes = 5 * (160 - 16)
     # what grows is the per-lane results only (8 metrics, a few copies while assembling): < 320 B a lane,
-    # against 360 ticks x 8 B x 2 traces = 5.8 kB a lane if traces were kept
-    assert big - small < 320 * extra_lanes, (small, big)
-    assert big < 0.1 * 5 * 160 * 360 * 8 * 2, big
+    # against 360 ticks x 8 B x 2 traces = 5.8 kB a lane if traces were kept (measured: 111 B a lane, 16 -> 160)
+    assert big - small < 320 * extra_lanes, ("the peak grows with the cohort", small, big)
+    # the fixed part (the kernels' scratch, the plans, one chunk): 370 kB measured at 16 patients (09ec32d); the cap
+    # catches a new buffer per kernel call such as 13b04ba's unasked benchmark scratch (+234 kB), not a few kB
+    assert small < 512_000, ("the fixed working set grew", small)
 
 
 def test_a_study_that_would_not_fit_is_refused_up_front_with_the_estimate(tmp_path):
