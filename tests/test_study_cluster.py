@@ -104,3 +104,28 @@ def test_the_figures_drawn_by_local_workers_are_those_drawn_in_one_process(tmp_p
         assert a == b, n
     with DaskScheduler(workers=1, processes=False) as threads:
         assert not threads.local_processes  # threads of this process share one matplotlib: not a figure pool
+
+
+def test_a_sigterm_to_the_cli_and_its_workers_while_they_draw_leaves_no_temporary(tmp_path):
+    """`claddaemon study run --workers 1` in a process group of its own, SIGTERM to the whole group (as systemd or a
+    shell's job control sends it) once the worker has a figure's temporary open: the worker dies without unwinding,
+    the CLI unwinds (exit 143), closes the cluster and removes the dead worker's temporary (atomic.remove_orphans)."""
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "claddaemon.cli", "study", "run", "--out", str(out), "--workers", "1",
+                          "--design", "pid", "--Tu", "5", "--V", "1e-4"], start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen, t_end = None, time.monotonic() + 120
+    while seen is None and p.poll() is None and time.monotonic() < t_end:
+        if out.is_dir():
+            seen = next((f for f in out.iterdir() if f.name.startswith(".fig_") and f.name.endswith(".tmp")), None)
+        time.sleep(0.002)
+    if seen is not None:
+        os.killpg(p.pid, signal.SIGTERM)
+    err = p.communicate(timeout=120)[1]
+    assert seen is not None, ("no figure temporary seen before the run ended", p.returncode, err[-400:])
+    assert p.returncode == 143, err[-400:]
+    assert sorted(f.name for f in out.iterdir() if f.name.endswith(".tmp")) == [], err[-400:]

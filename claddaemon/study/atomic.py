@@ -2,14 +2,17 @@
 
 A study stopped while it writes (SIGTERM, Ctrl-C, a full disk, an error) leaves every output either
 complete under its final name or absent, never a truncated file under the final name; under
-`sigterm_exits()` a SIGTERM unwinds like an error, so the temporary is removed too (SIGKILL can
-still leave a hidden `.NAME.PID.tmp`).
+`sigterm_exits()` a SIGTERM unwinds like an error, so the temporary is removed too.  A writer that
+cannot unwind (SIGKILL; a cluster worker killed by a SIGTERM to its process group, or by its nanny
+when the cluster closes mid-draw) leaves a hidden `.NAME.PID.tmp`: `remove_orphans` removes those
+of ended processes, and the study CLI calls it on --out once its cluster is closed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import threading
 from pathlib import Path
@@ -27,6 +30,32 @@ def atomic_path(path: Path) -> Iterator[Path]:
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+_TEMPORARY = re.compile(r"\.(.+)\.(\d+)\.tmp")  # atomic_path's name: .NAME.PID.tmp
+
+
+def remove_orphans(directory: Path) -> list[Path]:
+    """Remove atomic_path's temporaries in `directory` whose writing process has ended (PID not running); the
+    paths removed.  A running writer's temporary is kept (its own rename or unlink follows)."""
+    removed = []
+    for p in sorted(Path(directory).glob(".*.tmp")):
+        m = _TEMPORARY.fullmatch(p.name)
+        if m and not _running(int(m.group(2))):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed.append(p)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # no signal sent: only whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def write_text(path: Path, text: str) -> None:

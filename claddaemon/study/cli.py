@@ -253,6 +253,7 @@ def _main(a) -> int:
     sched = _scheduler(a)
     if sched is None:
         return 2
+    local = sched.local_processes  # its workers may write into --out (the figures)
     try:
         if a.engine != "numpy" and a.estimator == "steady":
             from .chunks import warm_up
@@ -261,6 +262,10 @@ def _main(a) -> int:
         return _study(a, sched)
     finally:
         sched.close()
+        if local and a.out.is_dir():  # a worker killed mid-write (it cannot unwind) left its temporary
+            from .atomic import remove_orphans
+
+            remove_orphans(a.out)
 
 
 def _scheduler(a):
