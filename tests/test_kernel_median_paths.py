@@ -76,7 +76,8 @@ def _hard_lanes(T, k0, rng):
         np.full(T, 0.5) * np.where(np.arange(T) < T // 2, 1.0, 1.2),  # y = y_sp: every PE 0 (ties)
         from_pe(rng.integers(-3, 4, m).astype(float)),  # many ties
         from_pe(np.where(np.arange(m) < m // 2, -1e3, 1.0) + 1e-3 * rng.standard_normal(m)),  # the middle two
-        from_pe(1.0 + rng.uniform(0, 1 / 128, m)),  # all in one bin: more than _SORT_MAX collected
+        from_pe(np.where(np.arange(m) < 3, -1.0, 1.0 + rng.uniform(0, 1 / 128, m))),  # one bin: > _SORT_MAX collected
+        from_pe(1.0 + rng.uniform(0, 1e-13, m)),  # one sign, within a few ulps of its mean: > _SORT_MAX as well
         from_pe(np.concatenate([rng.uniform(-50, -40, m // 2), rng.uniform(200, 300, m - m // 2)])),  # a gap
         from_pe(2.0 ** rng.integers(-30, 20, m) * rng.choice([-1.0, 1.0], m)),  # powers of two, both clamps
         from_pe(np.where(rng.random(m) < 0.1, np.inf, rng.standard_normal(m))),  # infinite PE
@@ -220,3 +221,60 @@ def test_bucket_scan_by_groups_finds_the_bins_of_the_kth():
                     else:
                         assert lo == hi
                     assert below == cum[lo] - hist[lo]
+
+
+def _one_sign_lanes(T, k0, rng):
+    """Marker traces (n, T) whose PE windows have one sign (binned as PE - their mean; |PE|'s median is |MDPE|),
+    among lanes of both signs in the same blocks."""
+    m = T - k0
+    ysp = np.full(T, 0.5)
+    def from_pe(pe):
+        y = np.full(T, 0.5)
+        y[k0:] = 0.5 * (1.0 + pe / 100.0)
+        return y
+    z = rng.standard_normal(m)
+    return np.stack([
+        from_pe(-4.0 + 0.5 * z), from_pe(3.0 + 0.5 * z), from_pe(-2.5 + 0.5 * np.abs(z)),  # offsets, as LQG's
+        from_pe(0.07 + 2.5 * z),  # both signs (c = 0)
+        from_pe(np.maximum(0.0, z)),  # +0.0 in half the ticks: one sign, the median 0 or next to it
+        from_pe(np.minimum(0.0, z)),  # -z's zeros are +0.0: both sign bits (c = 0)
+        from_pe(np.where(rng.random(m) < 0.1, np.inf, 1.0 + np.abs(z))),  # an infinite mean: c = 0, still one sign
+        from_pe(np.where(rng.random(m) < 0.6, -7.0, -7.0 - np.abs(z))),  # ties at the median
+        from_pe(-2.0 ** rng.integers(-30, 9, m)),  # powers of two, both clamps of x - c
+        from_pe(np.full(m, -3.0)),  # constant: every x - c = +0 or one value
+        0.5 + 1e-3 * rng.standard_normal(T),  # both signs
+        from_pe(1e-300 * (1.0 + np.abs(z))),  # subnormal-scale mean
+    ]), ysp
+
+
+@pytest.mark.parametrize("T", [700, 701])  # even and odd windows
+def test_one_sign_lanes_take_offset_bins_and_equal_the_numpy_definitions(T):
+    rng = np.random.default_rng(T + 1)
+    k0 = 100
+    Y, ysp = _one_sign_lanes(T, k0, rng)
+    Y = np.concatenate([Y, Y[::-1], Y[:3] * (1.0 + 1e-9)])  # two blocks and a part, in other lane orders
+    U = rng.uniform(0, 8, Y.shape)
+    M, ref = _fused_and_numpy(Y, U, ysp, k0)
+    for name in ("mdpe", "mdape", "wobble", "time_in_band"):
+        assert np.array_equal(M[:, METRICS.index(name)], ref[name]), (name, np.flatnonzero(M[:, METRICS.index(name)] != ref[name]))
+    np.testing.assert_allclose(M[:, METRICS.index("divergence")], ref["divergence"], rtol=1e-12, atol=1e-12)
+
+
+def test_offset_bins_hold_few_values_at_the_medians():
+    """An offset lane (PE -4 +- 0.5 %, 600 ticks) binned as PE - its mean: the median's bins and the |PE - MDPE|
+    bracket hold a few values (PE's own bins there held 28-44 in the paper's LQG lanes)."""
+    T, k0 = 720, 120
+    rng = np.random.default_rng(9)
+    pe = np.stack([-4.0 + 0.5 * rng.standard_normal(T - k0) for _ in range(kernel_metrics.LB)], axis=1)
+    V, U, ysp = np.full((T, kernel_metrics.LB), 0.5), np.ones((T, kernel_metrics.LB)), np.full(T, 0.5)
+    V[k0:] = 0.5 * (1.0 + pe / 100.0)
+    thc = _window(T, k0)
+    S, H, C, R, K, rs, hist, st, s2 = kernel_metrics._metrics_scratch(T - k0, thc)
+    M = np.empty((kernel_metrics.LB, 8))
+    kernel_metrics._block_sums(V, U, kernel_metrics.LB, ysp, k0, thc, S)
+    pe_k = V[k0:].copy()
+    kernel_metrics._block_medians(V, U.reshape(U.size), k0, kernel_metrics.LB, S, H, C, R, K, rs, hist, M, 0)
+    assert np.array_equal(M[:, 1], np.median(pe_k, axis=0)) and np.array_equal(M[:, 0], np.median(np.abs(pe_k), axis=0))
+    assert np.array_equal(M[:, 5], np.median(np.abs(pe_k - M[:, 1]), axis=0))
+    assert C[0].max() <= (T - k0) // 2 - 1 and C[1].max() <= 24, C  # (C: the deviations below, in the bracket)
+

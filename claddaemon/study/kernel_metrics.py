@@ -1,7 +1,8 @@
 """The study kernels' fused session metrics (metrics.lane_metrics; issue #27), on a block's buffers as it finishes
 (study/kernel.py's _block_out calls _block_metrics): LB lanes side by side, in the block's own buffers (PE over the
 marker, collected values over u).  The medians come from histograms of the float64 bits per lane (PE's also gives
-|PE|'s), a pass collecting the values in the median's bins and a selection among those few: exact (numpy's median).
+|PE|'s; a lane of one sign: of PE less its mean), a pass collecting the values in the median's bins and a selection
+among those few: exact (numpy's median).
 The per-row work of each pass (PE and the sums, the bins, the key checks) is one vector of the LB lanes, written as
 LLVM IR (_pe_row, _hist_row, _row_mask, _dev_row): numba's own loops over a row vectorised poorly or, with a
 constant trip count, along the ticks with a gather per value.  The same IEEE operations per lane as the scalar code
@@ -25,6 +26,7 @@ prepare_cache()  # (a per-user cache directory if needed; stale cached kernels d
 LB = 16  # lanes per block (measured: 8 and 16 fastest, 32 and 64 slower: the block state leaves L1)
 _SIGN = 0x8000000000000000
 _MAG = 0x7FFFFFFFFFFFFFFF
+_SEEN_NEG, _SEEN_POS, _SEEN_NAN = 1, 2, 4  # S[4]'s bits (_pe_row): a PE with its sign bit set, clear, a NaN PE
 
 try:
     import numba
@@ -78,23 +80,31 @@ try:
         """A <LB x i1> as the bits 0..LB-1 of an int64."""
         return builder.zext(builder.bitcast(c, ir.IntType(LB)), ir.IntType(64))
 
+    def _row_bits(context, builder, a, j, c):
+        """(x, d): row j of array struct a (ticks, LB) float64 and d = x - c (c an (LB,) float64 array struct), as
+        <LB x i64> bits."""
+        i64, vt, vd = ir.IntType(64), ir.VectorType(ir.IntType(64), LB), ir.VectorType(ir.DoubleType(), LB)
+        v = _vec(builder, a, builder.mul(j, ir.Constant(i64, LB)), vd)
+        return builder.bitcast(v, vt), builder.bitcast(builder.fsub(v, _vec(builder, c, ir.Constant(i64, 0), vd)), vt)
+
     @intrinsic
-    def _row_mask(typingctx, W, j, r0, r1, r2, r3):
-        """Row j of W (ticks, LB) uint64, as one vector of LB lanes: bit b if _order_key(W[j, b]) - r0[b] <= r1[b],
-        bit LB + b if (W[j, b] & _MAG) - r2[b] <= r3[b] (r0..r3 (LB,) uint64; the checks of _collect)."""
+    def _row_mask(typingctx, V, j, c, r0, r1, r2, r3):
+        """Row j of V (ticks, LB) float64, as one vector of LB lanes: bit b if _order_key(bits of V[j, b] - c[b]) -
+        r0[b] <= r1[b], bit LB + b if (V[j, b]'s bits & _MAG) - r2[b] <= r3[b] (c (LB,) float64, r0..r3 (LB,) uint64;
+        the checks of _collect)."""
         def codegen(context, builder, sig, args):
             i64, vt = ir.IntType(64), ir.VectorType(ir.IntType(64), LB)
             a = _arrays(context, builder, sig, args)
-            w = _vec(builder, a[0], builder.mul(args[1], ir.Constant(i64, LB)), vt)
-            r = [_vec(builder, x, ir.Constant(i64, 0), vt) for x in a[2:]]
-            key = builder.xor(w, builder.or_(builder.ashr(w, _splat(i64, 63)), _splat(i64, -_SIGN)))
+            w, dw = _row_bits(context, builder, a[0], args[1], a[2])
+            r = [_vec(builder, x, ir.Constant(i64, 0), vt) for x in a[3:]]
+            key = builder.xor(dw, builder.or_(builder.ashr(dw, _splat(i64, 63)), _splat(i64, -_SIGN)))
             x = builder.icmp_unsigned("<=", builder.sub(key, r[0]), r[1])
             ax = builder.icmp_unsigned("<=", builder.sub(builder.and_(w, _splat(i64, _MAG)), r[2]), r[3])
             return builder.or_(_mask(builder, x), builder.shl(_mask(builder, ax), ir.Constant(i64, LB)))
 
-        if not _c_arrays((W, types.uint64, 2), *((r, types.uint64, 1) for r in (r0, r1, r2, r3))):
+        if not _c_arrays((V, types.float64, 2), (c, types.float64, 1), *((r, types.uint64, 1) for r in (r0, r1, r2, r3))):
             return None
-        return types.int64(W, j, r0, r1, r2, r3), codegen
+        return types.int64(V, j, c, r0, r1, r2, r3), codegen
 
     @intrinsic
     def _dev_row(typingctx, V, j, c, r0, r1, cnt):
@@ -121,13 +131,14 @@ try:
     def _pe_row(typingctx, V, U, j, ys, tj, S, pe_too):
         """Row j of V and U (ticks, LB) float64 as vectors into S (6, LB) float64: S[3] += U[j]; if pe_too (a literal
         bool), also PE = (V[j] - ys) * 100 / ys written over V[j], S[0] += |PE|, S[1] += |PE| tj, S[2] += |PE| <= 10,
-        S[4] += PE is NaN (_block_sums' sums, per lane)."""
+        and S[4]'s bits |= _SEEN_NEG if PE's sign bit is set, _SEEN_POS if not, _SEEN_NAN if it is NaN (_block_sums'
+        sums, per lane)."""
         def codegen(context, builder, sig, args):
             i64, f64 = ir.IntType(64), ir.DoubleType()
             vd, vt = ir.VectorType(f64, LB), ir.VectorType(i64, LB)
             a = _arrays(context, builder, sig, args)
             off = builder.mul(args[2], ir.Constant(i64, LB))
-            terms = [None, None, None, _vec(builder, a[1], off, vd), None]
+            terms = [None, None, None, _vec(builder, a[1], off, vd)]
             if pe_too.literal_value:
                 pv = builder.bitcast(builder.gep(a[0].data, [off]), vd.as_pointer())
                 ysv, tjv = (builder.shuffle_vector(builder.insert_element(ir.Constant(vd, ir.Undefined), x, ir.Constant(
@@ -139,7 +150,11 @@ try:
                 one, zero = _splat(f64, 1.0), _splat(f64, 0.0)
                 terms[0], terms[1] = ab, builder.fmul(ab, tjv)
                 terms[2] = builder.select(builder.fcmp_ordered("<=", ab, _splat(f64, 10.0)), one, zero)
-                terms[4] = builder.select(builder.fcmp_unordered("uno", pe, pe), one, zero)
+                sign = builder.lshr(builder.bitcast(pe, vt), _splat(i64, 63))  # (_SEEN_POS - sign: _SEEN_NEG if set)
+                seen = builder.or_(builder.sub(_splat(i64, _SEEN_POS), sign), builder.select(
+                    builder.fcmp_unordered("uno", pe, pe), _splat(i64, _SEEN_NAN), _splat(i64, 0)))
+                fp = builder.bitcast(builder.gep(a[5].data, [ir.Constant(i64, 4 * LB)]), vt.as_pointer())
+                builder.store(builder.or_(builder.load(fp, align=8), seen), fp, align=8)
             for r, t in enumerate(terms):
                 if t is not None:
                     sp = builder.bitcast(builder.gep(a[5].data, [ir.Constant(i64, r * LB)]), vd.as_pointer())
@@ -152,26 +167,28 @@ try:
         return types.none(V, U, j, ys, tj, S, pe_too), codegen
 
     @intrinsic
-    def _hist_row(typingctx, W, j, H):
-        """Row j of W (ticks, LB) uint64 into the histograms H (LB, 2 _NQ) int32: H[b, _signed_bin(W[j, b], _QLO)] += 1,
-        the bins as one vector, the LB increments scalar."""
+    def _hist_row(typingctx, V, j, c, H, off):
+        """Row j of V (ticks, LB) float64 into the histograms H (LB, 2 _NQ) int32: H[b, _signed_bin(bits of V[j, b] -
+        c[b], _QLO)] += 1 (c (LB,) float64; off a literal bool: False takes c as 0, no subtraction), the bins as one
+        vector, the LB increments scalar."""
         def codegen(context, builder, sig, args):
             i64, vt = ir.IntType(64), ir.VectorType(ir.IntType(64), LB)
             a = _arrays(context, builder, sig, args)
-            w = _vec(builder, a[0], builder.mul(args[1], ir.Constant(i64, LB)), vt)
+            w = _row_bits(context, builder, a[0], args[1], a[2])[1 if off.literal_value else 0]
             q = builder.sub(builder.lshr(builder.and_(w, _splat(i64, _MAG)), _splat(i64, 52 - _MB)), _splat(i64, _QLO))
             q = builder.select(builder.icmp_signed(">", q, _splat(i64, 0)), q, _splat(i64, 0))
             q = builder.select(builder.icmp_signed("<", q, _splat(i64, _NQ - 1)), q, _splat(i64, _NQ - 1))
             q = builder.xor(q, builder.sub(_splat(i64, 0), builder.lshr(w, _splat(i64, 63))))
             idx = builder.add(q, ir.Constant(vt, [ir.Constant(i64, _NQ + 2 * _NQ * b) for b in range(LB)]))
             for b in range(LB):
-                hp = builder.gep(a[2].data, [builder.extract_element(idx, ir.Constant(ir.IntType(32), b))])
+                hp = builder.gep(a[3].data, [builder.extract_element(idx, ir.Constant(ir.IntType(32), b))])
                 builder.store(builder.add(builder.load(hp), ir.Constant(ir.IntType(32), 1)), hp)
             return context.get_dummy_value()
 
-        if not _c_arrays((W, types.uint64, 2), (H, types.int32, 2)):
+        if not (_c_arrays((V, types.float64, 2), (c, types.float64, 1), (H, types.int32, 2))
+                and isinstance(off, types.BooleanLiteral)):
             return None
-        return types.none(W, j, H), codegen
+        return types.none(V, j, c, H, off), codegen
 
     @intrinsic
     def _ctz(typingctx, m):
@@ -397,8 +414,8 @@ def _metrics_scratch(m, thc):
 @njit(cache=True, nogil=True)
 def _block_sums(YB, UB, nb, ysp, k0, thc, S):
     """PE (%) of the block's window over YB's rows k0.. (in place), and per lane into S: sum |PE|, sum |PE| thc,
-    ticks with |PE| <= 10 %, sum u over the session, NaN seen (> 0).  Each lane's sums in tick order (_pe_row: a row
-    of all LB lanes at once; the lanes past nb are scratch)."""
+    ticks with |PE| <= 10 %, sum u over the session, and as S[4]'s bits the signs and NaN seen (_pe_row).  Each
+    lane's sums in tick order (_pe_row: a row of all LB lanes at once; the lanes past nb are scratch)."""
     T = YB.shape[0]
     S[:, :] = 0.0
     for k in range(k0):
@@ -408,13 +425,13 @@ def _block_sums(YB, UB, nb, ysp, k0, thc, S):
 
 
 @njit(cache=True, nogil=True)
-def _collect(V, W, k0, nb, R, C, B, T, x, ape):
-    """Into lane b's part of B the values keyed in R (C counts): x (R[0:2]) from b T up, |x| (ape: R[2:4]) from (b+1) T down.
-    Each row's checks are one vector (_row_mask); only its few set bits are visited."""
-    keep = ((1 << nb) - 1) * ((1 if x else 0) | ((1 << LB) if ape else 0))
+def _collect(V, k0, R, C, B, T, keep, c):
+    """Into lane b's part of B the values keyed in R (C counts), for the lanes of keep's bits: x (bit b: x - c[b]'s key
+    in R[0:2]) from b T up, |x| (bit LB + b: in R[2:4]) from (b+1) T down.  Each row's checks are one vector
+    (_row_mask); only its few set bits are visited."""
     r0, r1, r2, r3 = R[0], R[1], R[2], R[3]
     for j in range(k0, V.shape[0]):
-        m = _row_mask(W, j, r0, r1, r2, r3) & keep
+        m = _row_mask(V, j, c, r0, r1, r2, r3) & keep
         if m:  # (x's bits, then |x|'s: no branch on which; 0.91-0.93 vs 0.97-0.98 ns per value)
             mx = m & ((1 << LB) - 1)
             while mx:
@@ -508,34 +525,58 @@ def _collect_dev(V, k0, nb, c, R, C, B, T):
 
 @njit(cache=True, nogil=True)
 def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
-    """Medians of PE, |PE| and |PE - MDPE| (PE in V's rows k0..; left PE or |PE - MDPE|) into M[ln, 1], 0, 5; B: scratch."""
+    """Medians of PE, |PE| and |PE - MDPE| (PE in V's rows k0..; left PE or |PE - MDPE|) into M[ln, 1], 0, 5; B: scratch.
+    A lane whose PE has one sign bit (S[4]: no NaN) is binned as PE - c, c its mean PE, so that the bins are
+    fine where its values are, not at 0 (an offset lane's median bins held 28-44 values, 2-7 this way); its |PE|'s
+    median is |MDPE| (|x| keeps or reverses the order of one sign's values).  The other lanes: c = 0, PE's own bins
+    (the upper half folded to |PE|'s)."""
     T = V.shape[0]
-    h, two, W = (T - k0) // 2, (T - k0) % 2 == 0, V.view(np.uint64)
+    m = T - k0
+    h, two, c, sgl = m // 2, m % 2 == 0, S[5], 0  # (S[5]: c per lane, then MDPE; sgl: the one-sign lanes' bits)
+    for b in range(LB):
+        seen = _bits(S[4, b])
+        one_sign = b < nb and (seen == _SEEN_NEG or seen == _SEEN_POS)
+        mean = (S[0, b] if seen == _SEEN_POS else -S[0, b]) / m
+        sgl |= (1 << b) if one_sign else 0
+        c[b] = mean if one_sign and 0.0 < abs(mean) < math.inf else 0.0
     for b in range(nb):
         H[b, :] = 0
-    for j in range(k0, T):
-        _hist_row(W, j, H)  # (all LB lanes: H has a row for each)
+    if sgl:  # (all LB lanes: H has a row for each)
+        for j in range(k0, T):
+            _hist_row(V, j, c, H, True)
+    else:  # (no offset lane: 0.07-0.11 us per lane less)
+        for j in range(k0, T):
+            _hist_row(V, j, c, H, False)
     one = True  # PE's and |PE|'s bins collected in one pass (their values fit in the lane's part of B)
     for b in range(nb):  # the bins of the two medians, as ranges of keys
         hs = H[b]
         slo, shi, sbelow = _bucket(hs, 2 * _NQ, h, two)
         lo, hi = _key_range(slo, shi, _QLO)
         R[0, b], R[1, b], K[0, b], C[0, b], C[1, b], n0 = lo, hi - lo, h - sbelow, 0, 0, hs[slo:shi + 1].sum()
-        for q in range(_NQ):  # |x|'s histogram into the upper half: bin q holds x's _NQ + q, _NQ - 1 - q
+        for q in range(_NQ):  # |x - c|'s histogram into the upper half: bin q holds x's _NQ + q, _NQ - 1 - q
             hs[_NQ + q] += hs[_NQ - 1 - q]
-        one &= n0 + _mag_bucket(hs[_NQ:], h, two, _QLO, R, K, b) <= T
-    _collect(V, W, k0, nb, R, C, B, T, True, one)
+        na = _mag_bucket(hs[_NQ:], h, two, _QLO, R, K, b)  # (one-sign lanes: only its lower edge, for _dev_bracket)
+        one &= n0 + (0 if (sgl >> b) & 1 else na) <= T
+    ape = ((1 << nb) - 1) & ~sgl  # the lanes whose |PE| is collected
+    _collect(V, k0, R, C, B, T, ((1 << nb) - 1) | ((ape if one else 0) << LB), c)
     mdpe = S[5]
-    for b in range(nb):  # PE's median, then |PE - MDPE|'s bracket from PE's histogram (a NaN lane: every value)
+    for b in range(nb):  # PE's median, then |PE - MDPE|'s bracket from the histogram (a NaN lane: every value)
+        cb = c[b]
         mdpe[b] = _pick(B[b * T:], C[0, b], K[0, b], two, rs, hist)
-        R[0, b], R[1, b] = 0, _MAG
-        if S[4, b] == 0.0 and abs(mdpe[b]) < math.inf:
-            lo, hi = _dev_bracket(H[b], mdpe[b], h, two, _float(np.int64(R[2, b])))
+        R[0, b], R[1, b], c0 = 0, _MAG, mdpe[b] - cb
+        if (_bits(S[4, b]) & _SEEN_NAN) == 0 and abs(c0) < math.inf:
+            lo, hi = _dev_bracket(H[b], c0, h, two, _float(np.int64(R[2, b])))
+            if cb != 0.0:  # (H holds x - c: widened by more than the roundings of x - c, c0 and x - MDPE)
+                e = (hi + abs(c0) + abs(cb)) * 2.0 ** -44
+                lo, hi = max(0.0, lo - e), hi + e
             R[0, b], R[1, b] = _bits(lo), _bits(hi) - _bits(lo)
     if not one:
-        _collect(V, W, k0, nb, R, C, B, T, False, True)
+        _collect(V, k0, R, C, B, T, ape << LB, c)  # (|x|'s bits only: c, now MDPE, unread)
     for b in range(nb):
-        M[b0 + b, 0] = _pick(B[(b + 1) * T - C[1, b]:], C[1, b], K[1, b], two, rs, hist)
+        if (sgl >> b) & 1:
+            M[b0 + b, 0] = abs(mdpe[b])
+        else:
+            M[b0 + b, 0] = _pick(B[(b + 1) * T - C[1, b]:], C[1, b], K[1, b], two, rs, hist)
     for _ in range(2):  # (a second pass only if a lane's bracket missed: that lane takes every value)
         C[:, :nb] = 0
         ok = True
@@ -564,6 +605,6 @@ def _block_metrics(YB, UB, nb, b0, ysp, k0, thc, M, ms):
         M[ln, 2] = S[3, b] / T
         M[ln, 6] = (S[1, b] - S[0, b] / m * st) / s2
         M[ln, 7] = 100.0 * S[2, b] / m
-        if S[4, b] > 0.0:  # a NaN marker in the window
+        if _bits(S[4, b]) & _SEEN_NAN:  # a NaN marker in the window
             M[ln, 0] = M[ln, 1] = M[ln, 5] = np.nan
         M[ln, 3], M[ln, 4] = M[ln, 1], M[ln, 0]
