@@ -9,6 +9,7 @@ intensity V only scales the stream.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 
 import numpy as np
@@ -29,9 +30,31 @@ def _key(text: str) -> int:
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
 
 
+def _words(n: int) -> list[int]:
+    """An int >= 0 as the 32-bit words SeedSequence reads it as, least significant first (0: one word)."""
+    out = [n & 0xFFFFFFFF]
+    n >>= 32
+    while n:
+        out.append(n & 0xFFFFFFFF)
+        n >>= 32
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _ty_words(Ty_s: float) -> tuple[int, ...]:
+    return tuple(_words(_key(repr(Ty_s))))
+
+
 def session_seed(seed: int, patient_id: str, Ty_s: float) -> np.random.SeedSequence:
-    """The SeedSequence of one session's noise stream."""
-    return np.random.SeedSequence(entropy=int(seed), spawn_key=(_key(str(patient_id)), _key(repr(float(Ty_s)))))
+    """The SeedSequence of one session's noise stream: SeedSequence(entropy=seed, spawn_key=(key(patient id),
+    key(T_y))), made from the entropy words that one assembles (the seed's, zero-padded to its pool of 4, then the
+    keys'): the same pool and stream, 3x faster to make (tests/test_noise_stream.py)."""
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"a noise seed is a whole number >= 0, not {seed}")
+    run = _words(seed)
+    words = run + [0] * (4 - len(run)) + _words(_key(str(patient_id))) + list(_ty_words(float(Ty_s)))
+    return np.random.SeedSequence(entropy=np.array(words, dtype=np.uint32))
 
 
 def stream_bit_generator(seed: int, patient_id: str, Ty_s: float) -> np.random.PCG64:
