@@ -6,7 +6,7 @@ population with each model's published variability, and prints the simulation's 
 CPU time, the wall time and the load (the machine is shared: run it under `taskset -c 1`).
 
     taskset -c 1 python benchmarks/bench_benchmark.py [--n 10000] [--model paper|bis] [--repeat 2]
-        [--engines numba,numpy] [--metrics fused,numpy]
+        [--engines numba,numpy] [--metrics fused,numpy] [--setup]
 
 --model paper: Schnider + the paper's PD on the compiled kernel (T_u 5 s, V 1e-6, no profile);
 --model bis: Eleveld + Minto + Bouillon BIS, remifentanil 0.25 ug/kg/min, struys2004 (the compiled
@@ -18,6 +18,9 @@ run under the same load).
 simulation alone) in each repeat: fused (in the compiled loops, study/kernel_bench.py) and numpy (from the
 traces, metrics.benchmark_metrics); each one's cost is its run's CPU less the run without metrics, printed as
 a share of that run's simulation CPU (issue 27 item 1: at most 30 %).
+--setup (numba engine): the run without metrics' CPU outside the compiled loops (cohort models, plant
+discretisation, noise streams, controllers: run_benchmark's thread CPU less its simulation's) as a share of
+the same run's simulation CPU; with --metrics '' --engines '' only those runs.
 """
 
 from __future__ import annotations
@@ -58,12 +61,14 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--engines", default="numba", help="comma-separated: numba, numpy (interleaved)")
     ap.add_argument("--metrics", default="fused,numpy", help="numba engine: comma-separated fused, numpy ('': off)")
+    ap.add_argument("--setup", action="store_true", help="numba engine: also the set-up's share (the run without "
+                    "the metrics, less its simulation) per round")
     a = ap.parse_args(argv)
     engines = [e for e in a.engines.split(",") if e]  # ('': only the --metrics runs)
     pats, sc, tm, basis = setup(a.model, a.n)
     designs = [DEFAULT_DESIGNS[k] for k in ("pid", "lqg", "ilqg")]
     paths = [m for m in a.metrics.split(",") if m] if "numba" in engines or not engines else []
-    if "numba" in engines or paths:  # compile or load the kernels outside the timing
+    if "numba" in engines or paths or a.setup:  # compile or load the kernels outside the timing
         run_benchmark(pats[:3], designs, sc, tm, basis=basis, keep=1, engine="numba")
     runs: dict[str, list] = {}
     for r in range(a.repeat):
@@ -72,9 +77,9 @@ def main(argv=None) -> int:
             _one(r, a, pats, designs, sc, tm, basis, eng, sims)
         if len(sims) == 2:
             print(f"[{r}] numpy / numba simulation CPU: {sims['numpy'] / sims['numba']:.2f}x")
-        if paths:
+        if paths or a.setup:
             _shares(r, a, pats, designs, sc, tm, basis, paths, runs)
-    if paths:
+    if paths or a.setup:
         _summary(a, runs)
     return 0
 
@@ -89,6 +94,11 @@ def _shares(r, a, pats, designs, sc, tm, basis, paths, runs) -> None:
                             bench_metrics={"fused": "auto"}.get(path, path))
         runs.setdefault(path, []).append((res.cpu_seconds, res.sim_cpu_seconds))
         if path == "none":
+            if a.setup:
+                setup = res.cpu_seconds - res.sim_cpu_seconds
+                print(f"[{r}] {a.model} set-up outside the compiled loops: {setup:.3f} s CPU = "
+                      f"{100 * setup / res.sim_cpu_seconds:.0f} % of the simulation ({res.sim_cpu_seconds:.3f} s CPU, "
+                      f"the same run); load {load0:.1f} -> {os.getloadavg()[0]:.1f}", flush=True)
             continue
         base, sim0 = runs["none"][-1]
         cost = res.cpu_seconds - base
@@ -101,6 +111,10 @@ def _summary(a, runs) -> None:
     """The shares from the minima over the rounds (the least disturbed run of each kind)."""
     base = min(c for c, _ in runs["none"])
     sim0 = min(s for _, s in runs["none"])
+    if a.setup:
+        setup = min(c - s for c, s in runs["none"])
+        print(f"{a.model}, min over {len(runs['none'])} rounds: set-up {setup:.3f} s CPU = {100 * setup / sim0:.0f} % of "
+              f"the simulation ({sim0:.3f} s CPU)", flush=True)
     for path, v in runs.items():
         if path == "none":
             continue
