@@ -45,16 +45,20 @@ def _ty_words(Ty_s: float) -> tuple[int, ...]:
     return tuple(_words(_key(repr(Ty_s))))
 
 
-def session_seed(seed: int, patient_id: str, Ty_s: float) -> np.random.SeedSequence:
-    """The SeedSequence of one session's noise stream: SeedSequence(entropy=seed, spawn_key=(key(patient id),
-    key(T_y))), made from the entropy words that one assembles (the seed's, zero-padded to its pool of 4, then the
-    keys'): the same pool and stream, 3x faster to make (tests/test_noise_stream.py)."""
+def session_entropy(seed: int, patient_id: str, Ty_s: float) -> list[int]:
+    """The 32-bit entropy words of one session's stream: those SeedSequence(entropy=seed, spawn_key=(key(patient
+    id), key(T_y))) assembles (the seed's, zero-padded to its pool of 4, then the keys'; tests/test_noise_stream.py)."""
     seed = int(seed)
     if seed < 0:
         raise ValueError(f"a noise seed is a whole number >= 0, not {seed}")
     run = _words(seed)
-    words = run + [0] * (4 - len(run)) + _words(_key(str(patient_id))) + list(_ty_words(float(Ty_s)))
-    return np.random.SeedSequence(entropy=np.array(words, dtype=np.uint32))
+    return run + [0] * (4 - len(run)) + _words(_key(str(patient_id))) + list(_ty_words(float(Ty_s)))
+
+
+def session_seed(seed: int, patient_id: str, Ty_s: float) -> np.random.SeedSequence:
+    """The SeedSequence of one session's noise stream, from its session_entropy (the same pool as the spawn_key
+    form's, 3x faster to make)."""
+    return np.random.SeedSequence(entropy=np.array(session_entropy(seed, patient_id, Ty_s), dtype=np.uint32))
 
 
 def stream_bit_generator(seed: int, patient_id: str, Ty_s: float) -> np.random.PCG64:

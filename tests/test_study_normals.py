@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from claddaemon.noise import NoiseStream, stream_bit_generator
+from claddaemon.noise import NoiseStream, session_entropy, stream_bit_generator
 from claddaemon.study import kernel, normals
 
 pytestmark = pytest.mark.skipif(not kernel.AVAILABLE, reason="numba is not installed (a core dependency; without it "
@@ -22,6 +22,26 @@ def test_a_sessions_draws_are_noise_streams_bit_for_bit():
             pid = f"p{k}"
             n = 7201 if Ty == 5.0 else 3601
             assert np.array_equal(normals.first_draws(3, pid, Ty, n), NoiseStream(3, pid, Ty).draws(n)), (pid, Ty)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 2 ** 32, 2 ** 70 + 3, 2 ** 130 + 7])
+def test_the_compiled_bit_generator_gives_numpys_raw_draws(seed):
+    """SeedSequence's pool and state words and PCG64's steps (normals._raw) against numpy's objects, for seeds of 1-5
+    words and streams of several ids and sample periods."""
+    for pid, Ty in (("p0", 5.0), ("", 2.5), ("a much longer patient id 12345", 10.0), ("b0042", 5.0)):
+        e = session_entropy(seed, pid, Ty)
+        raw = np.empty(3000, np.uint64)
+        normals._raw(np.array(e, np.uint64), len(e), raw)
+        assert np.array_equal(raw, stream_bit_generator(seed, pid, Ty).random_raw(3000)), (seed, pid, Ty)
+
+
+def test_stream_draws_gives_each_streams_draws_as_a_row():
+    ids = [f"b{i:04d}" for i in range(40)] + ["p0"]
+    got = normals.stream_draws(4, ids, 5.0, 721)
+    assert got.shape == (41, 721)
+    for i, pid in enumerate(ids):
+        assert np.array_equal(got[i], NoiseStream(4, pid, 5.0).draws(721)), pid
+    assert normals.stream_draws(4, [], 5.0, 721).shape == (0, 721)
 
 
 def test_the_rejections_and_the_tail_give_numpys_numbers():

@@ -29,7 +29,7 @@ from ..control.design import ControllerDesign, DesignBasis, build_controllers, c
 from ..control.kinds import KernelSetting
 from ..model import Patient, Plant, pd_model, pk_matrices, zoh
 from ..noise import NoiseStream
-from .normals import first_draws
+from .normals import stream_draws
 from ..noise import measurement_variance
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing, control_step, saturate
@@ -144,10 +144,7 @@ def lane_noise(lanes: list[Lane], plan: SessionPlan, seed: int) -> np.ndarray:
 
 def patient_noise(patients: list[Patient], plan: SessionPlan, seed: int) -> np.ndarray:
     """(n_patients, n_samples) standard-normal monitor noise, one stream per (seed, patient, T_y)."""
-    out = np.empty((len(patients), plan.n_samples))
-    for i, p in enumerate(patients):
-        out[i] = first_draws(seed, p.id, plan.timing.ty_s, plan.n_samples)  # NoiseStream's draws, bit for bit
-    return out
+    return stream_draws(seed, [p.id for p in patients], plan.timing.ty_s, plan.n_samples)  # NoiseStream's, bit for bit
 
 
 def _distinct(objs) -> list:

@@ -1,15 +1,19 @@
-"""A session's monitor noise for the study engine, bit for bit noise.NoiseStream's, about 2x faster (issue #27).
+"""The sessions' monitor noise for the study engine, bit for bit noise.NoiseStream's, about 5x faster (issue #27).
 
-`first_draws(seed, patient_id, Ty_s, n)` is `NoiseStream(seed, patient_id, Ty_s).draws(n)`: the first n
-standard normals of numpy's Generator.standard_normal on the stream's PCG64.  numpy's ziggurat (256 layers,
-one 64-bit draw per candidate: 8 bits pick the layer, 1 the sign, 52 the magnitude; a rejected candidate
-draws again, a wedge test or the tail draw uniforms (x >> 11) 2^-53) is run here in numba over the bit
+`stream_draws(seed, patient_ids, Ty_s, n)` is row by row `NoiseStream(seed, patient_id, Ty_s).draws(n)`: the
+first n standard normals of numpy's Generator.standard_normal on each stream's PCG64, in one compiled call for
+all the streams.  The bit generator is run here too: numpy's SeedSequence (its pool of 4 32-bit words mixed from
+the stream's entropy words, noise.session_entropy, and the state words drawn from it) and PCG64 (a 128-bit LCG
+with the XSL-RR output), so that no numpy objects are made per stream (about 30 of a stream's 40 us).
+numpy's ziggurat (256 layers, one 64-bit draw per candidate: 8 bits pick the layer, 1 the sign, 52 the
+magnitude; a rejected candidate draws again, a wedge test or the tail draw uniforms (x >> 11) 2^-53) is run here in numba over the bit
 generator's raw 64-bit outputs (PCG64.random_raw), with numpy's tables (numba's copy of them, used by its
 own port of numpy's Generator): the same operations on the same numbers.  The candidate's sign is applied
 by a multiplication by +-1.0 (exact, no branch: the sign bit is a coin flip that a branch mispredicts).
 The raw draws are taken with a margin (a candidate is rejected about 0.7 % of the time); in the rare case
 they run out, and whenever numba or the tables are missing or the first call's self-check against numpy
-fails, the draws come from NoiseStream itself.  The daemon keeps NoiseStream (no numba at its start-up).
+(bit generator and ziggurat) fails, the draws come from NoiseStream itself.  The daemon keeps NoiseStream
+(no numba at its start-up).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import logging
 
 import numpy as np
 
-from ..noise import NoiseStream, stream_bit_generator
+from ..noise import NoiseStream, session_entropy
 from .kernel_support import prepare_cache
 
 log = logging.getLogger(__name__)
@@ -84,26 +88,122 @@ if AVAILABLE:
         return p
 
 
+    _M32 = np.uint64(0xFFFFFFFF)
+    _S16, _S32, _S58, _S64 = np.uint64(16), np.uint64(32), np.uint64(58), np.uint64(64)
+    # numpy's SeedSequence (a pool of 4 32-bit words, O'Neill's hash and mix) and PCG64 (a 128-bit LCG, XSL-RR
+    # output): their constants
+    _INIT_A, _MULT_A = np.uint64(0x43B0D7E5), np.uint64(0x931E8875)
+    _INIT_B, _MULT_B = np.uint64(0x8B51F9DD), np.uint64(0x58F38DED)
+    _MIX_L, _MIX_R = np.uint64(0xCA01F9DD), np.uint64(0x4973F715)
+    _MUL_HI, _MUL_LO = np.uint64(0x2360ED051FC65DA4), np.uint64(0x4385DF649FCCF645)
+
+    @njit(cache=True, inline="always")
+    def _hashmix(v, h):
+        """(hashed v, next hash constant): SeedSequence's hashmix, in 32 bits."""
+        v = (v ^ h) & _M32
+        h = (h * _MULT_A) & _M32
+        v = (v * h) & _M32
+        return v ^ (v >> _S16), h
+
+    @njit(cache=True, inline="always")
+    def _mix(x, y):
+        r = (_MIX_L * x - _MIX_R * y) & _M32
+        return r ^ (r >> _S16)
+
+    @njit(cache=True, inline="always")
+    def _mulhi(a, b):
+        """The high 64 bits of the 128-bit product a b (uint64)."""
+        a0, a1, b0, b1 = a & _M32, a >> _S32, b & _M32, b >> _S32
+        p01, p10 = a0 * b1, a1 * b0
+        mid = ((a0 * b0) >> _S32) + (p01 & _M32) + (p10 & _M32)
+        return a1 * b1 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+
+    @njit(cache=True, inline="always")
+    def _step(hi, lo, ihi, ilo):
+        """PCG64's state (hi, lo) times its multiplier plus the increment (ihi, ilo), mod 2^128."""
+        nlo = lo * _MUL_LO
+        nhi = _mulhi(lo, _MUL_LO) + hi * _MUL_LO + lo * _MUL_HI
+        lo2 = nlo + ilo
+        return nhi + ihi + np.uint64(lo2 < nlo), lo2
+
+    @njit(cache=True, nogil=True)
+    def _raw(words, nw, raw):
+        """raw[:] = the first draws of PCG64(SeedSequence(entropy=words[:nw])).random_raw (words: 32-bit values)."""
+        pool = np.empty(4, np.uint64)
+        h = _INIT_A
+        for i in range(4):
+            pool[i], h = _hashmix(words[i] if i < nw else np.uint64(0), h)
+        for i in range(4):
+            for j in range(4):
+                if i != j:
+                    x, h = _hashmix(pool[i], h)
+                    pool[j] = _mix(pool[j], x)
+        for i in range(4, nw):
+            for j in range(4):
+                x, h = _hashmix(words[i], h)
+                pool[j] = _mix(pool[j], x)
+        st = np.empty(8, np.uint64)  # generate_state(4, uint64) as 8 words, little-endian pairs
+        h = _INIT_B
+        for i in range(8):
+            v = (pool[i % 4] ^ h) & _M32
+            h = (h * _MULT_B) & _M32
+            v = (v * h) & _M32
+            st[i] = v ^ (v >> _S16)
+        shi, slo = st[0] | (st[1] << _S32), st[2] | (st[3] << _S32)  # the initial state, then the sequence
+        qhi, qlo = st[4] | (st[5] << _S32), st[6] | (st[7] << _S32)
+        ihi, ilo = (qhi << np.uint64(1)) | (qlo >> np.uint64(63)), (qlo << np.uint64(1)) | np.uint64(1)
+        hi, lo = _step(np.uint64(0), np.uint64(0), ihi, ilo)
+        lo2 = lo + slo
+        hi, lo = hi + shi + np.uint64(lo2 < lo), lo2
+        hi, lo = _step(hi, lo, ihi, ilo)
+        for k in range(raw.shape[0]):
+            hi, lo = _step(hi, lo, ihi, ilo)
+            x, r = hi ^ lo, hi >> _S58
+            raw[k] = (x >> r) | (x << ((_S64 - r) & np.uint64(63)))
+
+    @njit(cache=True, nogil=True)
+    def _streams(W, NW, m, out, KI, WI, FI, R, INV_R):
+        """out[p] = the normals of stream p (entropy words W[p, :NW[p]]) from m raw draws each; ok[p] False where
+        m were too few."""
+        raw = np.empty(m, np.uint64)
+        ok = np.empty(out.shape[0], np.bool_)
+        for p in range(out.shape[0]):
+            _raw(W[p], NW[p], raw)
+            ok[p] = _fill(raw.view(np.int64), out[p], KI, WI, FI, R, INV_R) >= 0
+        return ok
+
+
 _checked: list[bool] = []  # [True] once the self-check passed, [False] if it failed (then NoiseStream)
 
 
-def _fast(seed: int, patient_id: str, Ty_s: float, n: int) -> np.ndarray | None:
-    raw = stream_bit_generator(seed, patient_id, Ty_s).random_raw(n + n // _MARGIN + 64).view(np.int64)
-    out = np.empty(n)
-    return out if _fill(raw, out, KI, WI, FI, R, INV_R) >= 0 else None
+def _fast(seed: int, patient_ids: list, Ty_s: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the streams' first n normals (P, n), ok (P,): False where the raw draws ran out)."""
+    E = [session_entropy(seed, pid, Ty_s) for pid in patient_ids]
+    NW = np.array([len(e) for e in E], dtype=np.int64)
+    W = np.zeros((len(E), int(NW.max(initial=0))), dtype=np.uint64)
+    for p, e in enumerate(E):
+        W[p, :len(e)] = e
+    out = np.empty((len(E), n))
+    return out, _streams(W, NW, n + n // _MARGIN + 64, out, KI, WI, FI, R, INV_R)
+
+
+def stream_draws(seed: int, patient_ids: list, Ty_s: float, n: int) -> np.ndarray:
+    """(P, n): row p NoiseStream(seed, patient_ids[p], Ty_s).draws(n), the same bits (see the module's notes)."""
+    ids = list(patient_ids)
+    if AVAILABLE and not _checked and ids:
+        ref = NoiseStream(seed, ids[0], Ty_s).draws(max(n, 20000))
+        got, ok = _fast(seed, ids[:1], Ty_s, ref.size)
+        _checked.append(bool(ok[0]) and np.array_equal(got[0], ref))
+        if not _checked[0]:
+            log.warning("the compiled noise draws differ from numpy's: the study draws its noise with numpy")
+    if AVAILABLE and _checked and _checked[0]:
+        out, ok = _fast(seed, ids, Ty_s, n)
+        for p in np.flatnonzero(~ok):
+            out[p] = NoiseStream(seed, ids[p], Ty_s).draws(n)
+        return out
+    return np.array([NoiseStream(seed, pid, Ty_s).draws(n) for pid in ids]).reshape(len(ids), n)
 
 
 def first_draws(seed: int, patient_id: str, Ty_s: float, n: int) -> np.ndarray:
-    """NoiseStream(seed, patient_id, Ty_s).draws(n), the same bits (see the module's notes)."""
-    if AVAILABLE and not _checked:
-        ref = NoiseStream(seed, patient_id, Ty_s).draws(max(n, 20000))
-        got = _fast(seed, patient_id, Ty_s, ref.size)
-        _checked.append(got is not None and np.array_equal(got, ref))
-        if not _checked[0]:
-            log.warning("the compiled noise draws differ from numpy's: the study draws its noise with numpy")
-        return ref[:n].copy()
-    if AVAILABLE and _checked[0]:
-        out = _fast(seed, patient_id, Ty_s, n)
-        if out is not None:
-            return out
-    return NoiseStream(seed, patient_id, Ty_s).draws(n)
+    """NoiseStream(seed, patient_id, Ty_s).draws(n), the same bits: stream_draws of one stream."""
+    return stream_draws(seed, [patient_id], Ty_s, n)[0]
