@@ -20,10 +20,10 @@ import numpy as np
 
 from ..control.design import ControllerDesign, DesignBasis
 from ..metrics import BENCH_METRICS, INDUCTION_WINDOW_MIN, benchmark_metrics
-from ..model import Patient
+from ..model import Patient, pd_model
 from ..scenario import Scenario
 from ..session import SessionPlan, Timing
-from .engine import Lane, default_engine, needs_reference_engine, run_lanes
+from .engine import LaneGrid, default_engine, needs_reference_engine, run_lanes
 
 STAT_COLUMNS = ("mean", "sd", "median", "q25", "q75", "min", "max", "n_nan")
 
@@ -80,8 +80,6 @@ def marker_falls(p: Patient) -> bool:
     """True if the patient's marker falls as the drug acts (BIS), from its PD's direction when the
     model library gives one, else from the sigmoid's sign (emax < 0 falls; the paper's 0-1 marker rises)."""
     try:  # the model library (issue 21) names each PD's direction (by the model's name: no per-patient model)
-        from ..model import pd_model
-
         return pd_model(p.model.pd).direction < 0
     except Exception:  # noqa: BLE001 - no library, or a Patient without a model: the sigmoid's sign
         return float(p.emax) < 0
@@ -129,7 +127,7 @@ def run_benchmark(patients: list[Patient], designs: list[ControllerDesign], scen
     for s in range(0, P, per):
         chunk = patients[s:s + per]
         n = len(chunk)
-        lanes = [Lane(p, d, timing.V) for d in designs for p in chunk]
+        lanes = LaneGrid(designs, [timing.V], chunk)  # design-major, as the metrics' reshape (D, n) reads them
         kept = max(0, min(nk, s + n) - s)  # the chunk's patients whose traces are kept, first in it
         traces = True  # the numpy metrics need every lane's trace; else only the kept lanes' are copied out
         if lean and (scenario.metric_signal == "measured" or not kept):
