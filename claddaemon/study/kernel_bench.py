@@ -25,9 +25,11 @@ from claddaemon import metrics
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, njit
 
 try:  # the per-row work as one vector of the LB lanes, in LLVM IR (as kernel_metrics' row ops: numba's own loops over
-    # a row's 16 lanes compiled to scalar code, and a kept value `x if c else a[b]` to masked stores)
+    # a row's 16 lanes compiled to scalar code, and a kept value `x if c else a[b]` to masked stores); the induction and
+    # count passes loop over their ticks inside the IR, so that their accumulators stay in registers
     from llvmlite import ir
     from numba import types
+    from numba.core import cgutils
     from numba.extending import intrinsic
 
     from claddaemon.study.kernel_metrics import _arrays, _c_arrays, _splat
@@ -57,64 +59,107 @@ try:  # the per-row work as one vector of the LB lanes, in LLVM IR (as kernel_me
     def _count(builder, c):
         return builder.select(c, _splat(_F64, 1.0), _splat(_F64, 0.0))
 
+    def _ld(builder, arr, k):
+        """arr[k] of a 1-D float64 array struct (k an i64)."""
+        return builder.load(builder.gep(arr.data, [k]))
+
+    def _i64(context, builder, sig, args, *idx):
+        """The integer arguments args[i] as i64 values."""
+        return [context.cast(builder, args[i], sig.args[i], types.int64) for i in idx]
+
+    def _ticks(builder, k0, k1, F, rows, body):
+        """Rows `rows` of F (vectors) through body(k, accs) -> accs for the ticks k = k0..k1-1 (i64), then back into
+        F: the accumulators stay in registers over the loop (allocas, promoted), not stored each tick."""
+        i64 = ir.IntType(64)
+        ptrs = [cgutils.alloca_once_value(builder, builder.load(_rowp(builder, F, ir.Constant(i64, r)), align=8))
+                for r in rows]
+        with cgutils.for_range_slice(builder, k0, k1, ir.Constant(i64, 1)) as (k, _):
+            for p, v in zip(ptrs, body(k, [builder.load(p) for p in ptrs])):
+                builder.store(v, p)
+        for p, r in zip(ptrs, rows):
+            builder.store(builder.load(p), _rowp(builder, F, ir.Constant(i64, r)), align=8)
+
+    def _ints(*ts):
+        return all(isinstance(t, types.Integer) for t in ts)
+
     @intrinsic
-    def _ind_row(typingctx, Y, k, s, thr, l10, h10, l20, h20, F):
-        """_induction's tick k: with y = Y[k] (LB lanes), sy = s y: F[0] <- min(F[0], k if sy < thr else inf),
-        F[1] <- sy if sy < F[1] (NaN skipped), F[2] += y finite, F[3] <- max(F[3], -1 if l10 < y < h10 else k),
-        F[4] the same for l20, h20."""
+    def _ind_rows(typingctx, Y, k1, s, T0, T1, T2, T3, T4, F):
+        """_induction's ticks k = 0..k1-1 (T0..T4: bench_plan's rows TH[0..4]): with y = Y[k] (LB lanes), sy = s y:
+        F[0] <- min(F[0], k if sy < s T0[k] else inf), F[1] <- sy if sy < F[1] (NaN skipped), F[2] += y finite,
+        F[3] <- max(F[3], -1 if T1[k] < y < T2[k] else k), F[4] the same for T3, T4."""
         def codegen(context, builder, sig, args):
             a = _arrays(context, builder, sig, args)
-            Yr, kk = a[0], args[1]
-            y = builder.load(_rowp(builder, Yr, kk), align=8)
-            sy = builder.fmul(_bcast(builder, args[2]), y)
-            fk = _bcast(builder, builder.sitofp(kk, _F64))
-            hit = builder.select(builder.fcmp_ordered("<", sy, _bcast(builder, args[3])), fk, _splat(_F64, np.inf))
-            _acc(builder, a[8], 0, lambda t: _least(builder, hit, t))
-            _acc(builder, a[8], 1, lambda e: _least(builder, sy, e))
-            fin = builder.fcmp_ordered("==", builder.fsub(y, y), _splat(_F64, 0.0))
-            _acc(builder, a[8], 2, lambda c: builder.fadd(c, _count(builder, fin)))
-            for r, (lo, hi) in ((3, (args[4], args[5])), (4, (args[6], args[7]))):
-                inside = builder.and_(builder.fcmp_ordered(">", y, _bcast(builder, lo)),
-                                      builder.fcmp_ordered("<", y, _bcast(builder, hi)))
-                w = builder.select(inside, _splat(_F64, -1.0), fk)
-                _acc(builder, a[8], r, lambda o, w=w: builder.select(builder.fcmp_ordered(">", w, o), w, o))
+            sv = _bcast(builder, args[2])
+
+            def body(kk, acc):
+                y = builder.load(_rowp(builder, a[0], kk), align=8)
+                sy = builder.fmul(sv, y)
+                fk = _bcast(builder, builder.sitofp(kk, _F64))
+                thr = _bcast(builder, builder.fmul(args[2], _ld(builder, a[3], kk)))
+                hit = builder.select(builder.fcmp_ordered("<", sy, thr), fk, _splat(_F64, np.inf))
+                fin = builder.fcmp_ordered("==", builder.fsub(y, y), _splat(_F64, 0.0))
+                out = [_least(builder, hit, acc[0]), _least(builder, sy, acc[1]),
+                       builder.fadd(acc[2], _count(builder, fin))]
+                for o, (lo, hi) in zip(acc[3:], ((a[4], a[5]), (a[6], a[7]))):
+                    inside = builder.and_(builder.fcmp_ordered(">", y, _bcast(builder, _ld(builder, lo, kk))),
+                                          builder.fcmp_ordered("<", y, _bcast(builder, _ld(builder, hi, kk))))
+                    w = builder.select(inside, _splat(_F64, -1.0), fk)
+                    out.append(builder.select(builder.fcmp_ordered(">", w, o), w, o))
+                return out
+
+            _ticks(builder, ir.Constant(ir.IntType(64), 0), *_i64(context, builder, sig, args, 1), a[8], range(5), body)
             return context.get_dummy_value()
 
-        if not _c_arrays((Y, types.float64, 2), (F, types.float64, 2)):
+        rows = ((t, types.float64, 1) for t in (T0, T1, T2, T3, T4))
+        if not (_c_arrays((Y, types.float64, 2), (F, types.float64, 2), *rows) and _ints(k1)):
             return None
-        return types.none(Y, k, s, thr, l10, h10, l20, h20, F), codegen
+        return types.none(Y, k1, s, T0, T1, T2, T3, T4, F), codegen
 
     @intrinsic
-    def _band_row(typingctx, Y, k, sp, bw, F):
-        """_counts' band test at tick k: F[0] += |Y[k] - sp| <= bw (LB lanes)."""
+    def _band_rows(typingctx, Y, k0, k1, SP, BW, F):
+        """_counts' band test over the ticks k0..k1-1: F[0] += |Y[k] - SP[k]| <= BW[k] (LB lanes, in tick order)."""
         def codegen(context, builder, sig, args):
             a = _arrays(context, builder, sig, args)
             i64v = ir.VectorType(ir.IntType(64), LB)
-            d = builder.fsub(builder.load(_rowp(builder, a[0], args[1]), align=8), _bcast(builder, args[2]))
-            ad = builder.bitcast(builder.and_(builder.bitcast(d, i64v), _splat(ir.IntType(64), 0x7FFFFFFFFFFFFFFF)), _VD)
-            inb = builder.fcmp_ordered("<=", ad, _bcast(builder, args[3]))
-            _acc(builder, a[4], 0, lambda c: builder.fadd(c, _count(builder, inb)))
+
+            def body(kk, acc):
+                y = builder.load(_rowp(builder, a[0], kk), align=8)
+                d = builder.bitcast(builder.fsub(y, _bcast(builder, _ld(builder, a[3], kk))), i64v)
+                ad = builder.bitcast(builder.and_(d, _splat(ir.IntType(64), 0x7FFFFFFFFFFFFFFF)), _VD)
+                inb = builder.fcmp_ordered("<=", ad, _bcast(builder, _ld(builder, a[4], kk)))
+                return [builder.fadd(acc[0], _count(builder, inb))]
+
+            _ticks(builder, *_i64(context, builder, sig, args, 1, 2), a[5], (0,), body)
             return context.get_dummy_value()
 
-        if not _c_arrays((Y, types.float64, 2), (F, types.float64, 2)):
+        if not (_c_arrays((Y, types.float64, 2), (SP, types.float64, 1), (BW, types.float64, 1), (F, types.float64, 2))
+                and _ints(k0, k1)):
             return None
-        return types.none(Y, k, sp, bw, F), codegen
+        return types.none(Y, k0, k1, SP, BW, F), codegen
 
     @intrinsic
-    def _over_row(typingctx, Y, U, k, s, edge, F):
-        """_counts' overdose test at tick k: d = s Y[k] < edge; F[1] += d, F[2] += U[k] where d (LB lanes)."""
+    def _over_rows(typingctx, Y, U, k0, k1, s, ED, F):
+        """_counts' overdose test over the ticks k0..k1-1: d = s Y[k] < s ED[k]; F[1] += d, F[2] += U[k] where d (LB
+        lanes, in tick order)."""
         def codegen(context, builder, sig, args):
             a = _arrays(context, builder, sig, args)
-            y = builder.load(_rowp(builder, a[0], args[2]), align=8)
-            u = builder.load(_rowp(builder, a[1], args[2]), align=8)
-            d = builder.fcmp_ordered("<", builder.fmul(_bcast(builder, args[3]), y), _bcast(builder, args[4]))
-            _acc(builder, a[5], 1, lambda c: builder.fadd(c, _count(builder, d)))
-            _acc(builder, a[5], 2, lambda c: builder.fadd(c, builder.select(d, u, _splat(_F64, 0.0))))
+            sv = _bcast(builder, args[4])
+
+            def body(kk, acc):
+                y = builder.load(_rowp(builder, a[0], kk), align=8)
+                u = builder.load(_rowp(builder, a[1], kk), align=8)
+                edge = _bcast(builder, builder.fmul(args[4], _ld(builder, a[5], kk)))
+                d = builder.fcmp_ordered("<", builder.fmul(sv, y), edge)
+                return [builder.fadd(acc[0], _count(builder, d)),
+                        builder.fadd(acc[1], builder.select(d, u, _splat(_F64, 0.0)))]
+
+            _ticks(builder, *_i64(context, builder, sig, args, 2, 3), a[6], (1, 2), body)
             return context.get_dummy_value()
 
-        if not _c_arrays((Y, types.float64, 2), (U, types.float64, 2), (F, types.float64, 2)):
+        if not (_c_arrays((Y, types.float64, 2), (U, types.float64, 2), (ED, types.float64, 1), (F, types.float64, 2))
+                and _ints(k0, k1)):
             return None
-        return types.none(Y, U, k, s, edge, F), codegen
+        return types.none(Y, U, k0, k1, s, ED, F), codegen
 
     @intrinsic
     def _hit_row(typingctx, Y, k, s, thr, F):
@@ -232,8 +277,7 @@ def _induction(Y, nb, b0, BM, plan, F):
         tt[b] = ex[b] = np.inf  # first tick past the near edge; the extreme of s y, NaN skipped (np.nanmin)
         fin[b] = 0.0  # finite values seen
         o10[b] = o20[b] = -1.0  # the last tick outside +-10 %, +-20 %
-    for k in range(ki):
-        _ind_row(Y, k, s, s * TH[0, k], TH[1, k], TH[2, k], TH[3, k], TH[4, k], F)
+    _ind_rows(Y, ki, s, TH[0], TH[1], TH[2], TH[3], TH[4], F)
     for b in range(nb):
         ln = b0 + b
         BM[ln, 0] = t[int(tt[b])] if tt[b] < np.inf else np.nan
@@ -256,10 +300,8 @@ def _counts(Y, UB, nb, b0, BM, plan, F):
     inb, deep, dose = F[0], F[1], F[2]
     for b in range(nb):
         inb[b] = deep[b] = dose[b] = 0.0  # in band, past the far edge, the dose given then (mg/min x ticks)
-    for k in range(ki, T):
-        _band_row(Y, k, TH[5, k], TH[6, k], F)
-    for k in range(kc, T):
-        _over_row(Y, UB, k, s, s * TH[7, k], F)
+    _band_rows(Y, ki, T, TH[5], TH[6], F)
+    _over_rows(Y, UB, kc, T, s, TH[7], F)
     m, nw = T - ki, T - kc
     for b in range(nb):
         ln = b0 + b
