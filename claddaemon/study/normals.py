@@ -1,4 +1,5 @@
-"""The sessions' monitor noise for the study engine, bit for bit noise.NoiseStream's, about 5x faster (issue #27).
+"""The sessions' monitor noise for the study engine, bit for bit noise.NoiseStream's, faster (issue #27: 7 against 40 us
+a stream of 720 draws in one call for 3000 streams; 0.47x NoiseStream's time at 7201 draws, benchmarks/bench_noise.py).
 
 `stream_draws(seed, patient_ids, Ty_s, n)` is row by row `NoiseStream(seed, patient_id, Ty_s).draws(n)`: the
 first n standard normals of numpy's Generator.standard_normal on each stream's PCG64, in one compiled call for
@@ -95,7 +96,6 @@ if AVAILABLE:
     _INIT_A, _MULT_A = np.uint64(0x43B0D7E5), np.uint64(0x931E8875)
     _INIT_B, _MULT_B = np.uint64(0x8B51F9DD), np.uint64(0x58F38DED)
     _MIX_L, _MIX_R = np.uint64(0xCA01F9DD), np.uint64(0x4973F715)
-    _MUL_HI, _MUL_LO = np.uint64(0x2360ED051FC65DA4), np.uint64(0x4385DF649FCCF645)
 
     @njit(cache=True, inline="always")
     def _hashmix(v, h):
@@ -110,21 +110,28 @@ if AVAILABLE:
         r = (_MIX_L * x - _MIX_R * y) & _M32
         return r ^ (r >> _S16)
 
-    @njit(cache=True, inline="always")
-    def _mulhi(a, b):
-        """The high 64 bits of the 128-bit product a b (uint64)."""
-        a0, a1, b0, b1 = a & _M32, a >> _S32, b & _M32, b >> _S32
-        p01, p10 = a0 * b1, a1 * b0
-        mid = ((a0 * b0) >> _S32) + (p01 & _M32) + (p10 & _M32)
-        return a1 * b1 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
 
-    @njit(cache=True, inline="always")
-    def _step(hi, lo, ihi, ilo):
-        """PCG64's state (hi, lo) times its multiplier plus the increment (ihi, ilo), mod 2^128."""
-        nlo = lo * _MUL_LO
-        nhi = _mulhi(lo, _MUL_LO) + hi * _MUL_LO + lo * _MUL_HI
-        lo2 = nlo + ilo
-        return nhi + ihi + np.uint64(lo2 < nlo), lo2
+    _I128 = ir.IntType(128)
+    _PCG_MUL = (0x2360ED051FC65DA4 << 64) | 0x4385DF649FCCF645  # PCG64's multiplier
+
+    @intrinsic
+    def _step(typingctx, hi, lo, ihi, ilo):
+        """PCG64's state (hi, lo) times its multiplier plus the increment (ihi, ilo), mod 2^128 (an i128 multiply:
+        numba has no 128-bit integers)."""
+        def codegen(context, builder, sig, args):
+            def join(h, lo_):
+                return builder.or_(builder.shl(builder.zext(h, _I128), ir.Constant(_I128, 64)), builder.zext(lo_, _I128))
+            x = builder.add(builder.mul(join(args[0], args[1]), ir.Constant(_I128, _PCG_MUL)), join(args[2], args[3]))
+            i64 = ir.IntType(64)
+            return context.make_tuple(builder, sig.return_type, (builder.trunc(builder.lshr(x, ir.Constant(_I128, 64)),
+                                                                               i64), builder.trunc(x, i64)))
+
+        if not all(t == types.uint64 for t in (hi, lo, ihi, ilo)):
+            return None
+        return types.UniTuple(types.uint64, 2)(hi, lo, ihi, ilo), codegen
 
     @njit(cache=True, nogil=True)
     def _raw(words, nw, raw):
