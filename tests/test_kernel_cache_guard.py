@@ -42,6 +42,16 @@ def test_the_kernel_modules_are_the_cached_ones_that_inline_each_other():
     assert "cache=True" in (STUDY / "kernel_laws.py").read_text()
 
 
+def test_every_kernel_module_is_in_the_digest():
+    """A study/kernel_*.py whose code the cached loops compile in (njit functions, numba overloads) is one of
+    KERNEL_MODULES; kernel_support (plain Python) and kernel_check (not cached, tests only) are not."""
+    found = {p.stem for p in STUDY.glob("kernel*.py")} - {"kernel_support", "kernel_check"}
+    assert found == set(ks.KERNEL_MODULES)
+    for m in found:
+        text = (STUDY / f"{m}.py").read_text()
+        assert "njit(" in text or "@overload(" in text, m
+
+
 def test_a_changed_law_drops_the_stale_cache_beside_the_sources(tmp_path, monkeypatch):
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     src = tmp_path / "study"

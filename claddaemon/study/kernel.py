@@ -42,7 +42,7 @@ from claddaemon.study.kernel_support import _cache_dir_fallback, compile_report,
 
 prepare_cache()  # (a per-user cache directory if needed; stale cached kernels dropped: kernel_support)
 from claddaemon.study.kernel_metrics import LB, _bits, _block_metrics, _float, _metrics_scratch  # noqa: E402,F401
-from claddaemon.study.kernel_bench import bench_scratch, block_bench  # noqa: E402
+from claddaemon.study.kernel_bind import loop_bench, loop_scratch  # noqa: E402
 
 try:
     from numba import njit
@@ -194,7 +194,7 @@ def pid_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     T = ysp.shape[0]
     m = T - kw0
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
-    bs = bench_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (kernel_bench)
+    bs = loop_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (None: no plan)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))
@@ -286,8 +286,7 @@ def _block_out(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT, n_steps, M, mtrue
             if want_yt and YT.shape[0] > 0:
                 for k in range(T):
                     YT[r, k] = YTB[k, b]
-    if BM.shape[0] > 0:
-        block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
+    loop_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)  # (compiled to nothing when bplan is None: kernel_bind)
     if M.shape[0] > 0:
         _block_metrics(YTB if mtrue else YB, UB, nb, b0, ysp, kw0, thc, M, ms)
 
@@ -339,7 +338,7 @@ def lqg_kernel(pat, Ad, Bd, x50, gam, e0, emax, unit, z_noise, nscale, dfac, jst
     m = T - kw0
     nsp = FF.shape[0]
     ms = _metrics_scratch(m if M.shape[0] > 0 else 0, thc)  # the fused metrics' buffers
-    bs = bench_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (kernel_bench)
+    bs = loop_scratch(bplan, T, M.shape[0] > 0, BM.shape[0] > 0, ms)  # the benchmark metrics' (None: no plan)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     YTB = np.empty((T, LB if want_yt else 0))

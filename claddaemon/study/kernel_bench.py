@@ -247,8 +247,9 @@ def bench_plan(t, y_sp, induction_end_min: float, falling: bool, disturbances=()
 
 
 def no_bench() -> tuple:
-    """(BM, plan) for a loop that computes no benchmark metrics: no rows, and an empty plan of the same types."""
-    return np.empty((0, len(BENCH_COLS))), bench_plan(np.zeros(0), np.zeros(0), 0.0, True)
+    """(BM, plan) for a loop that computes no benchmark metrics: no rows and no plan (the loop's specialisation
+    without the benchmark code: kernel_bind)."""
+    return np.empty((0, len(BENCH_COLS))), None
 
 
 @njit(cache=True, nogil=True)
@@ -377,7 +378,7 @@ def block_bench(YB, YTB, UB, nb, b0, BM, plan, bs):
             YC[:, :] = Y
             UC[:, :] = UB
             Yv, Uv = YC, UC
-        _block_metrics(Yv, Uv, nb, 0, TH[5], ki, thc, Mt, ms)
+        _block_metrics(Yv, Uv, nb, np.int64(0), TH[5], ki, thc, Mt, ms)  # (int64, not a literal 0: the loops' signature)
     for b in range(nb):
         ln = b0 + b
         if T - ki > 0:

@@ -43,7 +43,7 @@ def _cache_dir_fallback(module_dir: Path | None = None) -> None:
 #: the modules whose cached kernels inline each other's functions (numba keys a cached function on its
 #: own file only: a change to a shared law in kernel_laws.py would otherwise leave kernel.py's and
 #: kernel_surface.py's cached kernels stale); kernel_check.py is not cached
-KERNEL_MODULES = ("kernel", "kernel_laws", "kernel_metrics", "kernel_surface", "kernel_bench")
+KERNEL_MODULES = ("kernel", "kernel_laws", "kernel_metrics", "kernel_surface", "kernel_bench", "kernel_bind")
 DIGEST_FILE = "claddaemon-kernels.sha256"
 
 

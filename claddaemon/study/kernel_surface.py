@@ -31,8 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from .kernel import LB, njit
-from .kernel_bench import bench_scratch, block_bench
-from .kernel_metrics import _metrics_scratch
+from .kernel_bind import loop_bench, loop_scratch
 from .kernel_laws import apply_jumps, engage, lqg_tick, pid_tick
 
 
@@ -242,7 +241,7 @@ def pid_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
-    bs = bench_scratch(bplan, T, False, BM.shape[0] > 0, _metrics_scratch(0, bplan[5]))
+    bs = loop_scratch(bplan, T, False, BM.shape[0] > 0, None)  # (None without a plan: kernel_bind)
     ym = np.zeros(LB)
     yt = np.zeros(LB)
     u = np.zeros(LB)
@@ -282,8 +281,7 @@ def pid_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
             _advance(nb, step, u, XP, XR, AP, AR, PB, remi_mode, ratio, rr, tmp)
         if n_steps > 0:
             _block_traces(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT)
-            if BM.shape[0] > 0:
-                block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
+            loop_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
 
 
 @njit(cache=True, nogil=True)
@@ -299,7 +297,7 @@ def lqg_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
     AP, AR, PS, PB, XP, XR, MB, FV, YB, UB, YTB, tmp = _buffers_jit(ADp, ADr, dly, win, T, want_yt)
     AD1, AD2, HB, MD, XD = _delay_buffers_jit(dm, delayed)
     XQ = XD if delayed else XP  # the states the PD reads
-    bs = bench_scratch(bplan, T, False, BM.shape[0] > 0, _metrics_scratch(0, bplan[5]))
+    bs = loop_scratch(bplan, T, False, BM.shape[0] > 0, None)  # (None without a plan: kernel_bind)
     H = np.zeros((4, LB))
     ym = np.zeros(LB)
     yt = np.zeros(LB)
@@ -344,8 +342,7 @@ def lqg_surface_kernel(pat, ADp, BDp, ADr, BDr, eff, effr, SP, DA1, DB1, DA2, DB
             _advance(nb, step, u, XP, XR, AP, AR, PB, remi_mode, ratio, rr, tmp)
         if n_steps > 0:
             _block_traces(YB, UB, YTB, want_yt, nb, b0, rowmap, Y, U, YT)
-            if BM.shape[0] > 0:
-                block_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
+            loop_bench(YB, YTB, UB, nb, b0, BM, bplan, bs)
 
 
 #: the surface loops by the name of the paper loop whose controller (and family arguments) they share
