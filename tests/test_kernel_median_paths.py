@@ -197,10 +197,17 @@ def test_dev_bracket_from_the_abs_median_bins_holds_the_deviation_median(m):
         assert (np.abs(x) < alo).sum() <= h - two
         starts.add(alo > abs(c0))
         d = np.abs(x - c0)
-        for a in (alo, 0.0):  # (0: the walk from c0's bin)
-            lo, hi = kernel_metrics._dev_bracket(hs, c0, h, two, a)
-            assert (d < lo).sum() <= h - two and (d <= hi).sum() > h and lo <= np.median(d) <= hi, (a, lo, hi)
-    assert starts == {True, False}  # both starts taken
+        kk = h - 1 if two else h  # t0: the values of ranks qi + 1..qi + kk lie within it of c0, as _block_medians has it
+        qi = (m - kk - 1) // 2
+        hx = np.bincount([kernel_metrics._signed_bin(b, kernel_metrics._QLO) for b in x.view(np.uint64)], minlength=2 * nq)
+        bi, bj = (kernel_metrics._bucket(hx.astype(np.int32), 2 * nq, r, False)[0] for r in (qi, qi + kk + 1))
+        t0 = min(c0 - kernel_metrics._hi_edge(bi), kernel_metrics._lo_edge(bj) - c0)
+        assert (d < t0).sum() <= h - two
+        for a, t in ((alo, 0.0), (0.0, 0.0), (0.0, t0), (alo, t0)):  # (0: the walk from c0's bin)
+            lo, hi = kernel_metrics._dev_bracket(hs, c0, h, two, a, t)
+            assert (d < lo).sum() <= h - two and (d <= hi).sum() > h and lo <= np.median(d) <= hi, (a, t, lo, hi)
+            starts.add(("t0", t0 > max(alo - abs(c0), 0.0)))
+    assert starts >= {True, False, ("t0", True)}  # every start taken
 
 
 def test_bucket_scan_by_groups_finds_the_bins_of_the_kth():
@@ -221,6 +228,10 @@ def test_bucket_scan_by_groups_finds_the_bins_of_the_kth():
                     else:
                         assert lo == hi
                     assert below == cum[lo] - hist[lo]
+                    for k1 in {0, k // 2, k}:  # the same from a smaller rank's group (_block_medians' one scan)
+                        gk, ck = kernel_metrics._bucket_from(hist, nbin, k1, False, 0, 0)[3:]
+                        assert gk % g == 0 and ck == cum[gk - 1] * (gk > 0) <= k1
+                        assert kernel_metrics._bucket_from(hist, nbin, k, two, gk, ck)[:3] == (lo, hi, below)
 
 
 def _one_sign_lanes(T, k0, rng):
@@ -256,16 +267,18 @@ def test_one_sign_lanes_take_offset_bins_and_equal_the_numpy_definitions(T):
     U = rng.uniform(0, 8, Y.shape)
     M, ref = _fused_and_numpy(Y, U, ysp, k0)
     for name in ("mdpe", "mdape", "wobble", "time_in_band"):
-        assert np.array_equal(M[:, METRICS.index(name)], ref[name]), (name, np.flatnonzero(M[:, METRICS.index(name)] != ref[name]))
+        i = METRICS.index(name)
+        assert np.array_equal(M[:, i], ref[name]), (name, np.flatnonzero(M[:, i] != ref[name]))
     np.testing.assert_allclose(M[:, METRICS.index("divergence")], ref["divergence"], rtol=1e-12, atol=1e-12)
 
 
 def test_offset_bins_hold_few_values_at_the_medians():
     """An offset lane (PE -4 +- 0.5 %, 600 ticks) binned as PE - its mean: the median's bins and the |PE - MDPE|
-    bracket hold a few values (PE's own bins there held 28-44 in the paper's LQG lanes)."""
+    bracket hold a few values (PE's own bins there held 28-44 in the paper's LQG lanes); lanes about 0 too."""
     T, k0 = 720, 120
     rng = np.random.default_rng(9)
-    pe = np.stack([-4.0 + 0.5 * rng.standard_normal(T - k0) for _ in range(kernel_metrics.LB)], axis=1)
+    pe = np.stack([o + s * rng.standard_normal(T - k0) for o, s in [(-4.0, 0.5)] * 8 + [(-0.2, 0.8), (0.07, 2.5)] * 4],
+                  axis=1)  # (and lanes of both signs about 0, as ILQG's and PID's: c = 0, the bracket from t0)
     V, U, ysp = np.full((T, kernel_metrics.LB), 0.5), np.ones((T, kernel_metrics.LB)), np.full(T, 0.5)
     V[k0:] = 0.5 * (1.0 + pe / 100.0)
     thc = _window(T, k0)

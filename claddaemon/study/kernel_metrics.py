@@ -362,14 +362,20 @@ def _key_range(sa, sb, qlo):
 def _bucket(hist, nbin, k, two):
     """(lo, hi, below): bins lo..hi hold the k-th smallest (0-based) and, if two, the (k-1)-th; below: in bins < lo.
     The bins summed _SCAN at a time (a vector sum) up to the k-th's group, then one by one."""
-    c = g = 0
+    return _bucket_from(hist, nbin, k, two, 0, 0)[:3]
+
+
+@njit(cache=True, nogil=True)
+def _bucket_from(hist, nbin, k, two, g, c):
+    """_bucket's scan from group start g (a multiple of _SCAN) with c values in bins < g (at most k): (lo, hi, below,
+    the k-th's group start, the values below it), so that a larger rank's scan can go on from there."""
     while g + _SCAN <= nbin:
         s = hist[g:g + _SCAN].sum()
         if c + s > k:
             break
         c += s
         g += _SCAN
-    b = g
+    b, g0, c0 = g, g, c
     for b in range(g, nbin):
         if c + hist[b] > k:
             break
@@ -380,7 +386,7 @@ def _bucket(hist, nbin, k, two):
         while hist[lo] == 0:
             lo -= 1
         below = c - hist[lo]
-    return lo, b, below
+    return lo, b, below, g0, c0
 
 
 @njit(cache=True, nogil=True)
@@ -408,7 +414,7 @@ def _metrics_scratch(m, thc):
         s2 += thc[j] * thc[j]
         st += thc[j]
     return (np.empty((6, LB)), np.empty((LB, 2 * _NQ), np.int32), np.empty((2, LB), np.int64), np.empty((4, LB), np.uint64),
-            np.empty((2, LB), np.int64), np.empty((2, m), dtype=np.uint64), np.empty(_RADIX, np.int32), st, s2)
+            np.empty((4, LB), np.int64), np.empty((2, m), dtype=np.uint64), np.empty(_RADIX, np.int32), st, s2)
 
 
 @njit(cache=True, nogil=True)
@@ -482,12 +488,13 @@ def _hi_edge(s):
 
 
 @njit(cache=True, nogil=True)
-def _dev_bracket(hs, c0, h, two, alo):
+def _dev_bracket(hs, c0, h, two, alo, t0):
     """(lo, hi): at most h - two of the values x have |x - c0| < lo and more than h have it <= hi (c0 finite); x's
     histogram hs (_signed_bin, upper half folded to |x|'s) taken bin by bin outward, the nearer side first, from the
     bins of c0 +- lo0: alo >= 0 has at most h - two of the |x| below it (|x|'s median bins' lower edge), so by
-    |x - c0| >= |x| - |c0| so has lo0 = alo - |c0| (less 2^-40 of it for rounding; 0 if negative: from c0's bin)."""
-    kk, lo = h - 1 if two else h, max(0.0, (alo - abs(c0)) * (1.0 - 2.0 ** -40))
+    |x - c0| >= |x| - |c0| so has lo0 = alo - |c0|, or t0 if larger: also at most h - two below it (_block_medians:
+    the values between two ranks h - two + 1 apart); less 2^-40 of it for rounding; 0 if negative: from c0's bin."""
+    kk, lo = h - 1 if two else h, max(0.0, max(alo - abs(c0), t0) * (1.0 - 2.0 ** -40))
     a = _signed_bin(np.float64(c0 - lo).view(np.uint64), _QLO) - 1  # bins a + 1..z - 1 are in, c values
     z = _signed_bin(np.float64(c0 + lo).view(np.uint64), _QLO) + 1
     u = max(a + 1, _NQ)  # bins u..z - 1 of the upper half hold |x|'s: less their mirror bins 2 _NQ - z..2 _NQ - 1 - u
@@ -533,6 +540,8 @@ def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
     T = V.shape[0]
     m = T - k0
     h, two, c, sgl = m // 2, m % 2 == 0, S[5], 0  # (S[5]: c per lane, then MDPE; sgl: the one-sign lanes' bits)
+    kk = h - 1 if two else h
+    qi = (m - kk - 1) // 2  # the ranks qi, qi + kk + 1: about the quartiles, kk values between
     for b in range(LB):
         seen = _bits(S[4, b])
         one_sign = b < nb and (seen == _SEEN_NEG or seen == _SEEN_POS)
@@ -550,7 +559,9 @@ def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
     one = True  # PE's and |PE|'s bins collected in one pass (their values fit in the lane's part of B)
     for b in range(nb):  # the bins of the two medians, as ranges of keys
         hs = H[b]
-        slo, shi, sbelow = _bucket(hs, 2 * _NQ, h, two)
+        K[2, b], _, _, g, cg = _bucket_from(hs, 2 * _NQ, qi, False, 0, 0)  # (ranks qi <= h <= qi + kk + 1: one scan)
+        slo, shi, sbelow, g, cg = _bucket_from(hs, 2 * _NQ, h, two, g, cg)
+        K[3, b] = _bucket_from(hs, 2 * _NQ, qi + kk + 1, False, g, cg)[1]
         lo, hi = _key_range(slo, shi, _QLO)
         R[0, b], R[1, b], K[0, b], C[0, b], C[1, b], n0 = lo, hi - lo, h - sbelow, 0, 0, hs[slo:shi + 1].sum()
         for q in range(_NQ):  # |x - c|'s histogram into the upper half: bin q holds x's _NQ + q, _NQ - 1 - q
@@ -565,7 +576,8 @@ def _block_medians(V, B, k0, nb, S, H, C, R, K, rs, hist, M, b0):
         mdpe[b] = _pick(B[b * T:], C[0, b], K[0, b], two, rs, hist)
         R[0, b], R[1, b], c0 = 0, _MAG, mdpe[b] - cb
         if (_bits(S[4, b]) & _SEEN_NAN) == 0 and abs(c0) < math.inf:
-            lo, hi = _dev_bracket(H[b], c0, h, two, _float(np.int64(R[2, b])))
+            t0 = min(c0 - _hi_edge(K[2, b]), _lo_edge(K[3, b]) - c0) if qi + kk + 1 < m else 0.0  # (ranks qi+1..)
+            lo, hi = _dev_bracket(H[b], c0, h, two, _float(np.int64(R[2, b])), t0)
             if cb != 0.0:  # (H holds x - c: widened by more than the roundings of x - c, c0 and x - MDPE)
                 e = (hi + abs(c0) + abs(cb)) * 2.0 ** -44
                 lo, hi = max(0.0, lo - e), hi + e
