@@ -66,6 +66,10 @@ class _Timer(ev.Listener):
 
 def main() -> int:
     args = sys.argv[1:] or ["paper"]
+    if args[0] in ("-h", "--help"):  # this script's own usage (claddaemon's is after --)
+        print(__doc__)
+        shutil.rmtree(CACHE, ignore_errors=True)
+        return 0
     out = tempfile.mkdtemp(prefix="bench-compile-out-")
     if args[0] in ("paper", "benchmark"):
         args = ["study", args[0], "--out", out, "--no-figures"]
