@@ -36,6 +36,10 @@ def loop_bench(YB, YTB, UB, nb, b0, BM, plan, bs):
 try:
     from numba import types
     from numba.extending import overload
+except ImportError:  # pragma: no cover - without numba the loops are plain Python and call loop_scratch itself
+    overload = None
+
+if overload is not None:
 
     @overload(loop_scratch)
     def _loop_scratch(plan, T, keep, want, ms):  # (an overload: its return type, None or the tuple, by plan's type)
@@ -44,6 +48,3 @@ try:
         if isinstance(ms, types.NoneType):
             return lambda plan, T, keep, want, ms: bench_scratch(plan, T, keep, want, _metrics_scratch(0, plan[5]))
         return lambda plan, T, keep, want, ms: bench_scratch(plan, T, keep, want, ms)
-
-except ImportError:  # pragma: no cover - without numba the loops are plain Python and call the functions above
-    pass

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from claddaemon.study.kernel_metrics import LB, _block_metrics, _metrics_scratch, _pick, njit
-from claddaemon.study.kernel_bench import DIST0, NDIST, bench_scratch, block_bench
+from claddaemon.study.kernel_bench import DIST0, NDIST, block_bench
+from claddaemon.study.kernel_bind import loop_scratch
 
 
 @njit(nogil=True)
@@ -58,7 +59,7 @@ def bench_metrics(Y, U, plan):
     kernel_bench.bench_plan, in blocks of LB lanes as the loops run them: (n, columns) (tests and benchmarks)."""
     T, n = Y.shape
     BM = np.empty((n, DIST0 + NDIST * plan[1][3]))
-    bs = bench_scratch(plan, T, False, True, _metrics_scratch(0, plan[5]))
+    bs = loop_scratch(plan, T, False, True, None)  # (the loops' own binding: its stand-in band scratch)
     YB = np.empty((T, LB))
     UB = np.empty((T, LB))
     for b0 in range(0, n, LB):
